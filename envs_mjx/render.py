@@ -191,8 +191,13 @@ def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Arr
 
 
 def cast_rays_reference(m: mjx.Model, d: mjx.Data, origins, directions, bodyexclude=-1):
-    """`jax.vmap(mjx.ray)` over rays: the reference `cast_rays` is tested (and benchmarked) against."""
-    return jax.vmap(lambda p, v: mjx.ray(m, d, p, v, bodyexclude=bodyexclude))(origins, directions)
+    """`jax.vmap(mjx.ray)` over rays: the reference `cast_rays` is tested (and benchmarked) against.
+
+    mjx.ray moves rays into geom frames with matmuls, which GPUs run in TF32 by default (about 1e-3 relative
+    error, enough to flip near-tangent hits); the reference is traced at full float32 precision so that it
+    stays a reference there. `cast_rays` uses elementwise products and needs no such setting."""
+    with jax.default_matmul_precision("highest"):
+        return jax.vmap(lambda p, v: mjx.ray(m, d, p, v, bodyexclude=bodyexclude))(origins, directions)
 
 
 # --------------------------------------------------------------------------------------------- normals

@@ -187,13 +187,18 @@ def observe(params: Params, agent_state: AgentState, obs: Any, text: Instruction
     graph, inputs, cand_node, cand_world, scores = plan(params["planner"], agent_state.graph, feats, pose, text, cfg,
                                                         key=k_pl, train=train)
     og = og_logits(params["heads"]["og"], inputs.obj, text.feats, text.mask, cfg, key=k_og, train=train)
-    n = graph.valid.shape[-1]
-    out = StepOutput(features=feats, scores=scores, cand_world=cand_world, cand_mask=inputs.cand_mask,
-                     cand_node=cand_node, cur_node=graph.cur, og_logits=og,
-                     obj_world=to_world_frame(feats.obj_boxes[..., :2], pose),
-                     node=jnp.full((b,), -1, jnp.int32), stop=jnp.zeros((b,), bool), target_pos=pose[:, :2],
-                     path=jnp.full((b, n - 1), -1, jnp.int32), path_len=jnp.zeros((b,), jnp.int32))
-    return AgentState(graph=graph), out
+    return AgentState(graph=graph), step_output(feats, graph, inputs, cand_node, cand_world, scores, og, pose)
+
+
+def step_output(feats: Features, graph: GraphMemory, inputs, cand_node, cand_world, scores, og, pose) -> StepOutput:
+    """The StepOutput of `observe` from `plan`'s results, OG logits og (B, N_o) and pose (B, 3); the action fields
+    (node, stop, target_pos, path) are placeholders until `act`."""
+    b, n = pose.shape[0], graph.valid.shape[-1]
+    return StepOutput(features=feats, scores=scores, cand_world=cand_world, cand_mask=inputs.cand_mask,
+                      cand_node=cand_node, cur_node=graph.cur, og_logits=og,
+                      obj_world=to_world_frame(feats.obj_boxes[..., :2], pose),
+                      node=jnp.full((b,), -1, jnp.int32), stop=jnp.zeros((b,), bool), target_pos=pose[:, :2],
+                      path=jnp.full((b, n - 1), -1, jnp.int32), path_len=jnp.zeros((b,), jnp.int32))
 
 
 def act(agent_state: AgentState, out: StepOutput, node: jax.Array) -> tuple[AgentState, StepOutput]:

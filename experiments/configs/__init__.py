@@ -98,6 +98,6 @@ def tiny() -> Config:
                         max_target_objects=24),
         train=TrainConfig(pretrain_iters=24, pretrain_batch=2, perception_iters=6, pretrain_max_steps=7,
                           finetune_iters=12, finetune_batch=2, finetune_max_steps=6, max_hops=4,
-                          max_text_len=48, log_every=2, ckpt_every=10),
+                          log_every=2, ckpt_every=10),
         eval=EvalConfig(batch_size=4, max_steps_r2r=10, max_steps_rxr=15, max_steps_reverie=10),
     )

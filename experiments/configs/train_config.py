@@ -24,7 +24,8 @@ class TrainConfig:
     pretrain_batch: int = 12
     perception_iters: int = 5_000        # stage 1: only backbone + BEV encoder + object and map decoders learn
     pretrain_max_steps: int = 15         # poses rendered along each ground-truth path (longer paths are cut)
-    max_text_len: int = 80               # WordPiece tokens per instruction (BEVBert / VLN-CE BERT ids: 80)
+    max_text_len: int = 0                # WordPiece tokens per instruction; 0: the split's longest (rounded up to a
+                                         # multiple of 8, at most model.text_max_positions), as the evaluation does
     # auxiliary-task sampling weights (one task per mini-batch; OG only for SynREVERIE) and loss weights
     task_mlm: float = 1.0
     task_sap: float = 1.0

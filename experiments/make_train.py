@@ -1,0 +1,377 @@
+"""`make_train(cfg)`: pure, jittable pretraining and fine-tuning steps in the PureJaxRL manner.
+
+    fns = make_train(cfg)                     # closes over the static things: configs, environment, tokenizer ids
+    state = fns.init(key)                     # {'params', 'opt', 'key'}
+    state, metrics = fns.pretrain_step(state, data, stage, it)
+    state = fns.finetune_init(state['params'], key)
+    state, metrics = fns.finetune_step(state, data, it)
+
+A step is a pure function of (state, data): the mini-batch is drawn inside jit from the state's key
+(`train_data.episode_batch`), the environment is reset, stepped and rendered inside the compiled program, the
+loss, its gradient and the AdamW update follow. `jit_steps` compiles them for a device mesh (`parallel`).
+
+Pretraining (paper Sec. 4.1). Each episode of the batch is replayed along its ground-truth path: at pose t the
+agent is teleported there (`env.teleport`; t = 0 is the start pose, later poses face along the incoming path
+segment), the panorama is rendered, the agent step runs (Model I + graph + planner; rematerialised per step),
+the intermediate targets of that pose are looked up (`envs_mjx.targets.pose_targets`) and the intermediate
+losses computed per episode and step. Then ONE auxiliary task per mini-batch, drawn inside jit from the
+`train.task_*` weights and selected with `lax.switch` (a single compiled program; only the chosen branch runs):
+  MLM  BERT masking of the instruction, decoded with cross-attention to the BEV B of one random step of the path;
+  SAP  cross-entropy of the global / local / fused scores against the expert's node at every step
+       (the expert of `finetune_rollout`; its scores are computed along the path anyway);
+  OG   (SynREVERIE only) cross-entropy of the object logits at the last pose against the target object's query:
+       the query whose predicted centre is nearest the target's centre, minus the log-probability of its class
+       (a one-object version of the detection matching cost).
+Schedule: for the first `train.perception_iters` iterations (stage 1) only the two perception modules and what
+feeds them (backbone, BEV encoder, object and map decoders) are trainable and the loss is their part of the
+intermediate losses (depth + objects + map); afterwards (stage 2) everything trains on all intermediate losses
+plus the sampled task. The stage is a traced argument (the optimiser's trainable mask is then a traced boolean
+tree, which `optim.adamw_update` applies bit-exactly), so both stages share one compiled program.
+
+Fine-tuning: `finetune_rollout.finetune_rollout` (teacher + student forcing, online expert labels); gradient with
+respect to params['planner'] only, AdamW at train.finetune_lr with the trainable mask selecting the planner, so
+the backbone, the intermediate modules, the text encoder and the pretraining heads stay bit-identical.
+
+Safety: a step whose loss or gradient norm is not finite returns the input state unchanged (and `finite` False
+in its metrics), so the trainer can stop with the last good parameters.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_mjx.env import NavEnv, make_env
+from envs_mjx.targets import batch_targets, target_spec
+from p3nav_jax import model as model_lib
+from p3nav_jax import text as text_lib
+from p3nav_jax.config import OptimConfig
+from p3nav_jax.optim import adamw_init, adamw_update, trainable_mask
+from p3nav_jax.perception import Targets, intermediate_losses
+from p3nav_jax.pretrain_heads import mlm_loss, og_loss, sap_loss
+
+from . import parallel
+from .finetune_rollout import agent_obs, expert_node, finetune_rollout, model_observe
+from .train_data import TrainData, episode_batch
+
+__all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "pretrain_optim",
+           "finetune_optim", "poison_array", "PRETRAIN_TERMS", "FINETUNE_TERMS", "ground_truth_poses", "og_target",
+           "per_example_intermediate", "sample_indices"]
+
+TASKS = ("mlm", "sap", "og", "none")
+PERCEPTION_MODULES = (("perception", "backbone"), ("perception", "bev_encoder"), ("perception", "object_decoder"),
+                      ("perception", "map_decoder"))
+INTERMEDIATE_TERMS = ("depth", "obj_cls", "obj_box", "map", "waypoint", "scene")
+PRETRAIN_TERMS = ("total", "intermediate") + INTERMEDIATE_TERMS + ("aux", "sap")
+FINETUNE_TERMS = ("total", "ce_teacher", "ce_student")
+
+
+class TrainFns(NamedTuple):
+    init: Callable                # key -> pretraining state
+    pretrain_step: Callable       # (state, data, stage, it, poison) -> (state, metrics)
+    finetune_init: Callable       # (params, key) -> fine-tuning state
+    finetune_step: Callable       # (state, data, it, poison) -> (state, metrics)
+    masks: Callable               # params -> (stage-1, stage-2, fine-tuning) trainable masks (python-bool trees)
+    env: NavEnv
+    tasks: tuple                  # names of the auxiliary tasks in lax.switch order
+    task_probs: np.ndarray        # their sampling probabilities
+
+
+def pretrain_optim(cfg) -> OptimConfig:
+    """optim over the pretraining iterations (lr, warm-up, schedule, clipping from cfg.optim)."""
+    return dataclasses.replace(cfg.optim, total_steps=max(cfg.train.pretrain_iters, 1))
+
+
+def finetune_optim(cfg) -> OptimConfig:
+    t = cfg.train
+    return dataclasses.replace(cfg.optim, lr=t.finetune_lr, warmup_steps=t.finetune_warmup,
+                               total_steps=max(t.finetune_iters, 1))
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+def sample_indices(key, n_episodes: int, batch: int) -> jax.Array:
+    """(batch,) episode indices, without replacement when the split is large enough."""
+    return jax.random.choice(key, n_episodes, (batch,), replace=n_episodes < batch).astype(jnp.int32)
+
+
+def ground_truth_poses(ref_path, ref_mask, start, steps: int):
+    """Poses along the reference paths -> (poses (T, B, 3), valid (T, B)). Pose 0 is the start pose; pose t >= 1
+    stands on path point t facing along the segment from point t - 1; steps past the path repeat its last pose."""
+    b, lp = ref_mask.shape
+    n = jnp.maximum(ref_mask.sum(-1), 1)                                              # (B,)
+    t = jnp.arange(steps)
+    idx = jnp.minimum(t[:, None], n[None] - 1)                                        # (T, B)
+    prev = jnp.maximum(idx - 1, 0)
+    gather = lambda i: jnp.take_along_axis(ref_path, jnp.minimum(i, lp - 1).T[..., None], 1).transpose(1, 0, 2)
+    xy, xy_prev = gather(idx), gather(prev)
+    d = xy - xy_prev
+    yaw = jnp.where(idx == 0, start[None, :, 2], jnp.arctan2(d[..., 1], d[..., 0]))
+    xy = jnp.where((idx == 0)[..., None], start[None, :, :2], xy)
+    return jnp.concatenate([xy, yaw[..., None]], -1), t[:, None] < n[None]
+
+
+def og_target(obj_world, obj_logits, target_xy, target_cls):
+    """Index (B,) of the object query matched to the target: argmin over queries of |centre - target| (metres)
+    - log sigmoid(class logit of the target's class)."""
+    dist = jnp.linalg.norm(obj_world - target_xy[:, None], axis=-1)                   # (B, N_o)
+    logit = jnp.take_along_axis(obj_logits, target_cls[:, None, None].repeat(obj_logits.shape[1], 1), 2)[..., 0]
+    return jnp.argmin(dist - jax.nn.log_sigmoid(logit), -1).astype(jnp.int32)
+
+
+def per_example_intermediate(feats, targets: Targets, cfg) -> dict:
+    """`perception.intermediate_losses` of every batch row on its own -> dict of (B,) losses."""
+    def one(f, t):
+        add = lambda x: x[None]
+        return intermediate_losses(jax.tree_util.tree_map(add, f), jax.tree_util.tree_map(add, t), cfg)
+    return jax.vmap(one)(feats, targets)
+
+
+def _perception_total(losses: dict, cfg) -> jax.Array:
+    """The stage-1 part of the intermediate losses: depth, objects, map (model.loss_w_* weights)."""
+    return (cfg.loss_w_depth * losses["depth"] + cfg.loss_w_object * (losses["obj_cls"] + losses["obj_box"])
+            + cfg.loss_w_map * losses["map"])
+
+
+def _full_total(losses: dict, cfg) -> jax.Array:
+    return (_perception_total(losses, cfg) + cfg.loss_w_waypoint * losses["waypoint"]
+            + cfg.loss_w_scene * losses["scene"])
+
+
+def _tree_where(ok, new, old):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
+def poison_array(tcfg, phase: str) -> np.ndarray:
+    """The steps' `poison` argument from train.debug_nan_iter / debug_nan_term: int32 (iteration, term index
+    into PRETRAIN_TERMS or FINETUNE_TERMS), (-1, -1) for none. A runtime argument rather than a compiled-in
+    constant, so a fault-injection run executes the very program of a normal run."""
+    terms = PRETRAIN_TERMS if phase == "pretrain" else FINETUNE_TERMS
+    if tcfg.debug_nan_iter < 0:
+        return np.array([-1, -1], np.int32)
+    if tcfg.debug_nan_term not in terms:
+        if tcfg.debug_nan_term in PRETRAIN_TERMS + FINETUNE_TERMS:
+            return np.array([-1, -1], np.int32)
+        raise ValueError(f"train.debug_nan_term = {tcfg.debug_nan_term!r}: expected one of "
+                         f"{sorted(set(PRETRAIN_TERMS + FINETUNE_TERMS))}")
+    return np.array([tcfg.debug_nan_iter, terms.index(tcfg.debug_nan_term)], np.int32)
+
+
+def _poison(terms: dict, names: tuple, it, poison, only: tuple | None = None) -> dict:
+    """Multiply term `names[poison[1]]` by NaN at iteration poison[0] (fault injection for the non-finite
+    guard's tests); only the keys in `only` (default: all) that are present in `terms` are touched."""
+    out = dict(terms)
+    for k, name in enumerate(names):
+        if name in out and (only is None or name in only):
+            out[name] = out[name] * jnp.where((it == poison[0]) & (poison[1] == k), jnp.nan, 1.0)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- make_train
+def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
+    """Pure training functions for `cfg` (experiments.configs.Config). mesh: a `parallel.make_mesh()` mesh
+    whose 'data' axis splits the mini-batch (None: no sharding constraints). text_params: the text encoder to
+    start from (default: model.init's, i.e. MiniLM or a random BERT per cfg.model.text_encoder)."""
+    mcfg, tcfg = cfg.model, cfg.train
+    env = make_env(cfg.env)
+    spec = target_spec(mcfg, cfg.data, cfg.env.scene)
+    tok = text_lib.load_tokenizer()
+    special = text_lib.special_token_ids(tok)
+    special_ids = tuple(sorted({special["[PAD]"], special["[CLS]"], special["[SEP]"], special["[UNK]"],
+                                special["[MASK]"]}))
+    mask_id = special["[MASK]"]
+    use_og = tcfg.family == "SynREVERIE"
+    probs = np.array([tcfg.task_mlm, tcfg.task_sap, tcfg.task_og if use_og else 0.0], np.float64)
+    if (probs < 0).any() or probs.sum() <= 0:
+        raise ValueError(f"train.task_mlm / task_sap / task_og must be >= 0 with a positive sum (OG counts only for "
+                         f"SynREVERIE), got {probs.tolist()}")
+    probs = probs / probs.sum()
+    logp = jnp.log(jnp.asarray(probs, jnp.float32))
+    if mesh is not None:
+        for what, b in (("train.pretrain_batch", tcfg.pretrain_batch), ("train.finetune_batch", tcfg.finetune_batch)):
+            parallel.check_batch_divisible(b, mesh, what)
+    def masks_for(params):
+        stage1 = trainable_mask(params, include=[".".join(p) for p in PERCEPTION_MODULES])
+        stage2 = trainable_mask(params)
+        ft = trainable_mask(params, include=("planner",))
+        return stage1, stage2, ft
+
+    p_optim, f_optim = pretrain_optim(cfg), finetune_optim(cfg)
+
+    # ------------------------------------------------------------------------------------ init
+    def init(key):
+        k_params, k_state = jax.random.split(key)
+        params = model_lib.init(k_params, mcfg, text_params=text_params)
+        return {"params": params, "opt": adamw_init(params), "key": k_state}
+
+    def finetune_init(params, key):
+        return {"params": params, "opt": adamw_init(params), "key": key}
+
+    # ------------------------------------------------------------------------------------ pretraining
+    def model_step(params, agent, obs, text, key):
+        return model_observe(params, agent, obs, text, mcfg, key=key, train=True)
+
+    step_fn = jax.checkpoint(model_step) if tcfg.remat else model_step
+
+    def pretrain_loss(params, episode, extras, tables, key, stage, it, poison):
+        b = extras.tokens.shape[0]
+        k_text, k_reset, k_loop, k_task, k_pick, k_mlm = jax.random.split(key, 6)
+        text = model_lib.encode_instruction(params, extras.tokens, extras.tok_mask, mcfg, key=k_text, train=True)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, b), episode)
+        agent = model_lib.init_agent_state(mcfg, b)
+        poses, valid = ground_truth_poses(extras.ref_path, extras.ref_mask, episode.start_pose,
+                                          tcfg.pretrain_max_steps)
+        n_valid = valid.sum(0)                                                          # (B,)
+        pick = jax.random.randint(k_pick, (b,), 0, jnp.maximum(n_valid, 1))            # MLM's step
+        last = jnp.maximum(n_valid - 1, 0)
+        c = mcfg.d_model
+        zero_inter = {k: jnp.zeros(()) for k in INTERMEDIATE_TERMS}
+        carry0 = (state, agent, jnp.zeros((b, mcfg.bev_size ** 2, c)), jnp.zeros((b, mcfg.num_object_queries)),
+                  jnp.zeros((b, mcfg.num_object_queries, 2)), jnp.zeros((b, mcfg.num_object_queries,
+                                                                         mcfg.num_object_classes)),
+                  zero_inter, {"sap": jnp.zeros(()), "sap_global": jnp.zeros(()), "sap_local": jnp.zeros(()),
+                               "sap_fused": jnp.zeros(())}, jnp.zeros(()))
+
+        def body(carry, xs):
+            state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
+            t, pose, ok, k = xs
+            state = jax.vmap(env.teleport)(state, pose[:, :2], pose[:, 2])
+            obs = agent_obs(env, state, cfg, tables, extras.house)
+            agent, out = step_fn(params, agent, obs, text, k)
+            f = out.features
+            targets = Targets(**batch_targets(tables, extras.house, obs.pose, spec))
+            inter = per_example_intermediate(f, targets, mcfg)
+            w = ok.astype(jnp.float32)
+            inter_sum = {kk: inter_sum[kk] + (inter[kk] * w).sum() for kk in INTERMEDIATE_TERMS}
+            label = expert_node(agent.graph, out.scores.allowed, episode, obs.pose[:, :2], tcfg.expert_stop_radius,
+                                env.cfg.success_distance)
+            sap = sap_loss(out.scores, out.cand_node, out.cand_mask, label, ok, mcfg)
+            n_t = w.sum()
+            sap_sum = {kk: sap_sum[kk] + sap[kk] * n_t for kk in sap_sum}
+            here = lambda sel, new, old: jnp.where(sel.reshape(sel.shape + (1,) * (new.ndim - 1)), new, old)
+            bev_pick = here(pick == t, f.bev, bev_pick)
+            og_last = here(last == t, out.og_logits, og_last)
+            objw_last = here(last == t, out.obj_world, objw_last)
+            objl_last = here(last == t, f.obj_logits, objl_last)
+            return (state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n + n_t), None
+
+        keys = jax.random.split(k_loop, tcfg.pretrain_max_steps)
+        xs = (jnp.arange(tcfg.pretrain_max_steps), poses, valid, keys)
+        carry, _ = jax.lax.scan(body, carry0, xs)
+        _, _, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
+        n_steps = jnp.maximum(valid.sum(), 1).astype(jnp.float32)
+        terms = {k: v / n_steps for k, v in inter_sum.items()}
+        sap_means = {k: v / jnp.maximum(sap_n, 1.0) for k, v in sap_sum.items()}
+
+        # one auxiliary task per mini-batch
+        task = jnp.where(stage == 1, len(TASKS) - 1, jax.random.categorical(k_task, logp)).astype(jnp.int32)
+        tgt = jnp.maximum(extras.target_object, 0)
+        og_valid = extras.target_object >= 0
+
+        def mlm_branch(_):
+            return tcfg.w_mlm * mlm_loss(params["text"], params["heads"]["mlm"], extras.tokens, extras.tok_mask,
+                                         bev_pick, k_mlm, mcfg, special_ids=special_ids, mask_id=mask_id,
+                                         train=True)
+
+        def sap_branch(_):
+            return tcfg.w_sap * sap_means["sap"]
+
+        def og_branch(_):
+            t_xy = jnp.take_along_axis(tables.obj_xy[extras.house], tgt[:, None, None], 1)[:, 0]
+            t_cls = jnp.take_along_axis(tables.obj_cls[extras.house], tgt[:, None], 1)[:, 0]
+            label = og_target(jax.lax.stop_gradient(objw_last), jax.lax.stop_gradient(objl_last), t_xy, t_cls)
+            return tcfg.w_og * og_loss(og_last, label, og_valid)
+
+        def none_branch(_):
+            return jnp.zeros(())
+
+        aux = jax.lax.switch(task, [mlm_branch, sap_branch, og_branch, none_branch], None)
+        terms = _poison({**terms, "aux": aux, "sap": sap_means["sap"]}, PRETRAIN_TERMS, it, poison)
+        inter_total = jnp.where(stage == 1, _perception_total(terms, mcfg), _full_total(terms, mcfg))
+        terms = _poison({**terms, "intermediate": inter_total}, PRETRAIN_TERMS, it, poison, only=("intermediate",))
+        total = tcfg.w_intermediate * terms["intermediate"] + terms["aux"]
+        terms = _poison({**terms, "total": total}, PRETRAIN_TERMS, it, poison, only=("total",))
+        metrics = {**terms, **{k: v for k, v in sap_means.items() if k != "sap"}, "task": task,
+                   "agent_steps": valid.sum().astype(jnp.float32)}
+        return terms["total"], metrics
+
+    def pretrain_step(state, data: TrainData, stage, it, poison):
+        key, k_batch, k_loss = jax.random.split(state["key"], 3)
+        idx = sample_indices(k_batch, data.ep_house.shape[0], tcfg.pretrain_batch)
+        episode, extras = parallel.shard_batch(episode_batch(data, idx), mesh)
+        params = state["params"]
+        s1, s2, _ = masks_for(params)
+        (loss, metrics), grads = jax.value_and_grad(pretrain_loss, has_aux=True)(params, episode, extras,
+                                                                                 data.tables, k_loss, stage, it,
+                                                                                 poison)
+        trainable = jax.tree_util.tree_map(lambda a, b: jnp.where(stage == 1, a, b), s1, s2)
+        new_params, new_opt, stats = adamw_update(grads, state["opt"], params, p_optim, trainable=trainable)
+        ok = jnp.isfinite(loss) & jnp.isfinite(stats["grad_norm"])
+        new = {"params": _tree_where(ok, new_params, params), "opt": _tree_where(ok, new_opt, state["opt"]),
+               "key": key}
+        return new, {**metrics, **stats, "finite": ok}
+
+    # ------------------------------------------------------------------------------------ fine-tuning
+    tw, sw = float(tcfg.teacher_weight), float(tcfg.student_weight)
+    if tw < 0 or sw < 0 or tw + sw <= 0:
+        raise ValueError(f"train.teacher_weight / student_weight must be >= 0 with a positive sum, got {tw}, {sw}")
+
+    def finetune_loss(planner_params, frozen, episode, tokens, tok_mask, house, adjacency, tables, key, it, poison):
+        b = tokens.shape[0]
+        groups = [g for g, wgt in (("teacher", tw), ("student", sw)) if wgt > 0]
+        rep = len(groups)
+        cat = lambda x: jnp.concatenate([x] * rep, 0) if rep > 1 else x
+        ep2 = jax.tree_util.tree_map(cat, episode)
+        teacher = jnp.concatenate([jnp.full((b,), g == "teacher") for g in groups])
+        ep2, tok2, mask2, house2, adj2, teacher = parallel.shard_batch(
+            (ep2, cat(tokens), cat(tok_mask), cat(house), cat(adjacency), teacher), mesh)
+        out = finetune_rollout(planner_params, frozen, ep2, tok2, mask2, teacher, key, env=env, cfg=cfg,
+                               tables=tables, house=house2, adjacency=adj2)
+        terms = {}
+        for i, g in enumerate(groups):
+            rows = slice(i * b, (i + 1) * b)
+            terms[f"ce_{g}"] = out.ce[:, rows].sum() / jnp.maximum(out.counted[:, rows].sum(), 1)
+        terms = _poison(terms, FINETUNE_TERMS, it, poison)
+        total = sum((tw if g == "teacher" else sw) * terms[f"ce_{g}"] for g in groups)
+        terms = _poison({**terms, "total": total}, FINETUNE_TERMS, it, poison, only=("total",))
+        succ = (out.final_geodesic <= env.cfg.success_distance) & out.stopped
+        metrics = {**terms, "sr_" + groups[-1]: succ[(rep - 1) * b:].mean(),
+                   "ne_" + groups[-1]: out.final_geodesic[(rep - 1) * b:].mean(),
+                   "agent_steps": out.active.sum().astype(jnp.float32),
+                   "low_level_steps": out.low_level_steps.sum().astype(jnp.float32)}
+        return terms["total"], metrics
+
+    def finetune_step(state, data: TrainData, it, poison):
+        key, k_batch, k_loss = jax.random.split(state["key"], 3)
+        idx = sample_indices(k_batch, data.ep_house.shape[0], tcfg.finetune_batch)
+        episode, extras = episode_batch(data, idx)
+        params = state["params"]
+        frozen = {k: v for k, v in params.items() if k != "planner"}
+        _, _, ft = masks_for(params)
+        (loss, metrics), g_planner = jax.value_and_grad(finetune_loss, has_aux=True)(
+            params["planner"], frozen, episode, extras.tokens, extras.tok_mask, extras.house, extras.adjacency,
+            data.tables, k_loss, it, poison)
+        grads = {**jax.tree_util.tree_map(jnp.zeros_like, frozen), "planner": g_planner}
+        new_params, new_opt, stats = adamw_update(grads, state["opt"], params, f_optim, trainable=ft)
+        ok = jnp.isfinite(loss) & jnp.isfinite(stats["grad_norm"])
+        new = {"params": _tree_where(ok, new_params, params), "opt": _tree_where(ok, new_opt, state["opt"]),
+               "key": key}
+        return new, {**metrics, **stats, "finite": ok}
+
+    return TrainFns(init=init, pretrain_step=pretrain_step, finetune_init=finetune_init, finetune_step=finetune_step,
+                    masks=masks_for, env=env, tasks=TASKS, task_probs=probs)
+
+
+def jit_steps(fns: TrainFns, mesh=None, donate: bool = False):
+    """(pretrain_step, finetune_step) compiled with replicated state and data on `mesh` (None: default device).
+    donate=True donates the input state's buffers (the trainer's loop; not for callers that reuse the state)."""
+    kw = {}
+    if mesh is not None:
+        rep = parallel.replicated(mesh)
+        kw = dict(in_shardings=None, out_shardings=rep)
+    dn = (0,) if donate else ()
+    pre = jax.jit(fns.pretrain_step, donate_argnums=dn, **kw)
+    fin = jax.jit(fns.finetune_step, donate_argnums=dn, **kw)
+    return pre, fin

@@ -1,0 +1,93 @@
+"""Data parallelism through `jax.sharding`: one 1-D mesh over every device, the batch axis sharded, parameters,
+optimiser state and the dataset replicated.
+
+The trainer jits its step with replicated in/out shardings and puts one `with_sharding_constraint` on the
+gathered mini-batch (`shard_batch`); XLA's SPMD partitioner then runs each device's share of the rollouts and
+inserts the all-reduce of the gradients (the per-example work is independent, the loss is a mean over the
+batch). The same code runs on one device (the constraint is then a no-op), so a 2-device step computes the
+1-device step's numbers up to the order of floating-point reductions.
+
+Multi-host: `maybe_initialize_distributed` calls `jax.distributed.initialize()` when the usual coordinator
+variables are set (JAX_COORDINATOR_ADDRESS, or a cluster environment JAX detects itself: SLURM, Open MPI,
+Kubernetes/GKE via JAX_NUM_PROCESSES + JAX_PROCESS_ID), before any other JAX call. The mesh then spans the
+devices of every process (`jax.devices()`); each process feeds the same replicated data (the dataset is small
+and deterministic), so no per-host input pipeline is needed.
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+__all__ = ["DATA_AXIS", "maybe_initialize_distributed", "make_mesh", "replicated", "batch_sharding",
+           "shard_batch", "check_batch_divisible", "replicate"]
+
+DATA_AXIS = "data"
+_COORDINATOR_VARS = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
+_initialized = False
+
+
+def maybe_initialize_distributed() -> bool:
+    """jax.distributed.initialize() when a coordinator address is configured (or SLURM / OMPI multi-process
+    variables are present); returns whether it ran. Safe to call twice."""
+    global _initialized
+    if _initialized:
+        return True
+    env = os.environ
+    coordinator = next((env[v] for v in _COORDINATOR_VARS if env.get(v)), None)
+    multi = (coordinator is not None or int(env.get("SLURM_NTASKS", "1")) > 1
+             or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1)
+    if not multi:
+        return False
+    kwargs = {}
+    if coordinator is not None:
+        kwargs["coordinator_address"] = coordinator
+        if env.get("JAX_NUM_PROCESSES"):
+            kwargs["num_processes"] = int(env["JAX_NUM_PROCESSES"])
+        if env.get("JAX_PROCESS_ID"):
+            kwargs["process_id"] = int(env["JAX_PROCESS_ID"])
+    jax.distributed.initialize(**kwargs)
+    _initialized = True
+    return True
+
+
+def make_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named 'data' over `devices` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("make_mesh: no devices")
+    return Mesh(np.asarray(devices), (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """Leading axis split over the 'data' axis, the rest replicated."""
+    return NamedSharding(mesh, P(DATA_AXIS))
+
+
+def check_batch_divisible(batch: int, mesh: Mesh, what: str = "batch") -> None:
+    n = mesh.devices.size
+    if batch % n:
+        raise ValueError(f"{what} = {batch} must be a multiple of the number of devices ({n}) for data parallelism")
+
+
+def shard_batch(tree, mesh: Mesh | None):
+    """Inside jit: constrain every leaf's leading (batch) axis to be split over the mesh; no-op without a mesh
+    or on one device. Scalars (no batch axis) are left alone."""
+    if mesh is None or mesh.devices.size == 1:
+        return tree
+    spec = batch_sharding(mesh)
+    return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, spec) if getattr(x, "ndim", 0)
+                                  else x, tree)
+
+
+def replicate(tree, mesh: Mesh | None):
+    """Host / device arrays -> arrays replicated over the mesh (device_put; no-op without a mesh)."""
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, replicated(mesh))

@@ -1,0 +1,312 @@
+"""Train P3Nav: `python -m experiments.train --config NAME [--set key=value ...] [--resume] [--out runs/NAME]`.
+
+One run = build (or find) the data, pretrain, fine-tune, evaluate (`make train` runs the `tiny` preset end to
+end). The steps are `experiments.make_train`'s compiled programs; this file is the host loop around them:
+
+- run directory (default runs/NAME): config.json (the full config), run.json (code version from git, command,
+  devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.npz (atomic, the last
+  `train.keep_checkpoints` kept), pretrained/ (the last pretraining checkpoint), loss_curves.png,
+  summary.json (timings: iterations/s and agent planning steps/s per phase) and eval.md;
+- iterations are counted globally: pretraining 0 .. P-1, fine-tuning P .. P+F-1; a checkpoint named N holds the
+  state after N iterations (params, AdamW state, PRNG key, phase), written every `train.ckpt_every` iterations,
+  at the end of pretraining and at the end;
+- `--resume` continues from the last complete checkpoint; the state, data and mini-batch draws are pure
+  functions of it, so the resumed run computes exactly the losses the uninterrupted run would (a SIGKILL loses
+  at most the iterations since that checkpoint). Without `--resume` an existing run directory with checkpoints
+  is an error, never silently overwritten;
+- a non-finite loss or gradient stops the run with a message naming the iteration and the loss terms (exit
+  status 3); the compiled step has already refused the update and no checkpoint is written after it, so the
+  last checkpoint is the last good state;
+- with several devices the mini-batch is sharded over all of them (`experiments.parallel`), multi-host when
+  the coordinator variables are set.
+
+`run_training(cfg, out_dir)` is the same as a function (used by experiments.ablate); it returns the path of
+the final checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from p3nav_jax.checkpoint import (CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint,
+                                  save_checkpoint)
+
+from . import parallel
+from .configs import get_config, to_dict
+from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
+
+__all__ = ["NonFiniteLoss", "run_training", "main", "RESUME_COMPARE", "finetune_key"]
+
+# config fields that must match for --resume (the rest, e.g. logging or iteration counts, may change)
+RESUME_COMPARE = ("seed", "model", "optim", "env", "data", "train.family", "train.pretrain_batch",
+                  "train.finetune_batch", "train.pretrain_max_steps", "train.finetune_max_steps",
+                  "train.perception_iters", "train.finetune_lr", "train.finetune_warmup", "train.teacher_weight",
+                  "train.student_weight", "train.task_mlm", "train.task_sap", "train.task_og",
+                  "train.max_text_len", "train.max_hops", "train.expert_stop_radius")
+_SHOW = {"pretrain": ("total", "intermediate", "aux"), "finetune": ("total", "ce_teacher", "ce_student")}
+_NOT_LOSSES = {"finite", "task", "lr", "grad_norm", "agent_steps", "low_level_steps"}
+_METRICS = ("sr_", "ne_")          # fine-tuning rollout statistics, logged as metric/..., not losses
+_PANELS = [("pretraining: total, intermediate, auxiliary task", "pretrain",
+            ["loss/total", "loss/intermediate", "loss/aux"]),
+           ("pretraining: intermediate losses", "pretrain",
+            [f"loss/{k}" for k in ("depth", "obj_cls", "obj_box", "map", "waypoint", "scene")]),
+           ("pretraining: SAP (every step; in the loss when sampled)", "pretrain",
+            ["loss/sap", "loss/sap_global", "loss/sap_local", "loss/sap_fused"]),
+           ("fine-tuning: cross-entropy to the expert", "finetune",
+            ["loss/total", "loss/ce_teacher", "loss/ce_student"]),
+           ("fine-tuning: sampled rollouts, navigation error (m)", "finetune", ["metric/ne_student"])]
+
+
+class NonFiniteLoss(RuntimeError):
+    """A training step produced a non-finite loss or gradient; the message names the iteration and terms."""
+
+    def __init__(self, step: int, phase: str, terms: dict, checkpoint: str | None):
+        self.step, self.phase, self.terms, self.checkpoint = step, phase, terms, checkpoint
+        bad = {k: v for k, v in terms.items() if not math.isfinite(v)}
+        names = ", ".join(f"{k}={v}" for k, v in bad.items()) or "grad_norm"
+        super().__init__(f"non-finite loss at iteration {step} ({phase}): {names}; stopped, last good checkpoint "
+                         f"{checkpoint or '(none)'}")
+
+
+def finetune_key(pretrain_key):
+    """The fine-tuning state's PRNG key, a pure function of the pretraining state's (so a run resumed at the
+    phase boundary draws the same fine-tuning batches)."""
+    return jax.random.fold_in(pretrain_key, 0xF1)
+
+
+def _floats(metrics: dict) -> dict:
+    return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
+
+
+def _save(ckdir, step, state, cfg, phase, keep):
+    return save_checkpoint(ckdir, step, state["params"], state["opt"], to_dict(cfg), keep=keep,
+                           extra={"key": state["key"], "phase": phase})
+
+
+def _check_resume_config(stored: dict, cfg) -> None:
+    from p3nav_jax.checkpoint import config_differences
+    diffs = config_differences(stored, to_dict(cfg), compare=RESUME_COMPARE)
+    if diffs:
+        raise CheckpointError("cannot resume: the checkpoint was written with a different config:\n  "
+                              + "\n  ".join(diffs))
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def _evaluate(cfg, params, out: Path, log) -> str | None:
+    """The evaluation issue's metric table for the trained family, or a message when it is not in yet."""
+    try:
+        from .evaluate import evaluate, format_tables
+    except ImportError as e:
+        log(f"evaluation is not in yet (experiments.evaluate: {e}); skipping the metric table")
+        return None
+    results, _ = evaluate(cfg, params, cfg.eval.split, families=(cfg.train.family,), policies=("model",),
+                          progress=False)
+    md = format_tables(results)
+    (out / "eval.md").write_text(md)
+    log(md)
+    return md
+
+
+def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | None = None, progress: bool = True,
+                 log=print) -> str | None:
+    """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
+    docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch."""
+    from .build_dataset import build as build_dataset
+    from .make_train import jit_steps, make_train, poison_array
+    from .train_data import load_train_data
+
+    parallel.maybe_initialize_distributed()
+    t_start = time.perf_counter()
+    tcfg = cfg.train
+    P, F = int(tcfg.pretrain_iters), int(tcfg.finetune_iters)
+    out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
+    ckdir = out / "checkpoints"
+    out.mkdir(parents=True, exist_ok=True)
+    existing = list_checkpoints(ckdir)
+    if existing and not resume:
+        raise FileExistsError(f"{out} already holds checkpoints ({existing[-1][1]}): pass --resume to continue that "
+                              f"run, or --out another directory")
+    main_proc = jax.process_index() == 0
+
+    # ---------------------------------------------------------------------------------------- data
+    build_dataset(cfg, out_root=tcfg.data_root, progress=progress)
+    t0 = time.perf_counter()
+    mesh = parallel.make_mesh() if len(jax.devices()) > 1 else None
+    data = load_train_data(cfg)
+    data = parallel.replicate(data, mesh) if mesh is not None else jax.device_put(data)
+    log(f"data: {data.ep_house.shape[0]} {tcfg.family} train episodes in {data.house_model['geom_pos'].shape[0]} "
+        f"houses ({time.perf_counter() - t0:.1f} s); devices: {len(jax.devices())} x {jax.devices()[0].platform}")
+
+    fns = make_train(cfg, mesh=mesh)
+    pre_jit, fin_jit = jit_steps(fns, mesh, donate=True)
+
+    # ---------------------------------------------------------------------------------------- state
+    latest = latest_checkpoint(ckdir) if resume else None
+    if latest is not None:
+        ck = load_checkpoint(latest)
+        _check_resume_config(ck["config"], cfg)
+        step, phase = int(ck["step"]), ck["extra"]["phase"]
+        state = {"params": ck["params"], "opt": ck["opt_state"], "key": ck["extra"]["key"]}
+        log(f"resuming from {latest} (iteration {step}, {phase})")
+    else:
+        t0 = time.perf_counter()
+        state = fns.init(jax.random.key(cfg.seed))
+        step, phase = 0, "pretrain"
+        if main_proc:
+            _save(ckdir, 0, state, cfg, phase, tcfg.keep_checkpoints)
+        log(f"initialised parameters ({sum(x.size for x in jax.tree_util.tree_leaves(state['params'])):,}) in "
+            f"{time.perf_counter() - t0:.1f} s")
+    if phase == "pretrain" and step >= P:
+        state = fns.finetune_init(state["params"], finetune_key(state["key"]))
+        phase = "finetune"
+    if main_proc:   # after the resume check: a refused resume leaves the run directory as it was
+        _write_json(out / "config.json", to_dict(cfg))
+        _write_json(out / "run.json", {"code_version": code_version(), "command": sys.argv, "python": sys.version,
+                                       "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
+                                       "host": platform.node(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                       "resumed_from": latest})
+    state = parallel.replicate(state, mesh) if mesh is not None else jax.device_put(state)
+
+    jsonl = JsonlLog(out / "train.jsonl", truncate_after=step if latest is not None else None)
+    bar = Progress(P + F, start=step, desc=phase, show=_SHOW[phase], disable=not progress)
+    timings = {}
+    last_ckpt = latest_checkpoint(ckdir)
+
+    def run_phase(name, start, end, compiled, extra_args):
+        nonlocal state, last_ckpt
+        poison = poison_array(tcfg, name)
+        t_run, agent_steps, low_steps, n = 0.0, 0.0, 0.0, 0
+        for it in range(start, end):
+            t0 = time.perf_counter()
+            state, metrics = compiled(state, data, *extra_args(it), np.int32(it), poison)
+            m = _floats(metrics)
+            dt = time.perf_counter() - t0
+            t_run += dt
+            n += 1
+            agent_steps += m.get("agent_steps", 0.0)
+            low_steps += m.get("low_level_steps", 0.0)
+            losses = {k: v for k, v in m.items() if k not in _NOT_LOSSES and not k.startswith(_METRICS)}
+            stats = {f"metric/{k}": v for k, v in m.items() if k.startswith(_METRICS)}
+            if not m["finite"] or not all(math.isfinite(v) for v in losses.values()):
+                bad = {f"loss/{k}": v if math.isfinite(v) else str(v) for k, v in losses.items()}
+                jsonl.write({"step": it, "phase": name, "event": "non_finite", **bad})
+                bar.close()
+                raise NonFiniteLoss(it, name, {**losses, "grad_norm": m["grad_norm"]}, last_ckpt)
+            bar.update(1, losses)
+            if it == start or (it + 1) % tcfg.log_every == 0 or it + 1 == end:
+                rec = {"step": it, "phase": name, "iter": it - (0 if name == "pretrain" else P),
+                       **{f"loss/{k}": v for k, v in losses.items()}, **stats, "lr": m["lr"],
+                       "grad_norm": m["grad_norm"],
+                       "agent_steps": m.get("agent_steps", 0.0), "seconds": dt,
+                       "it_per_s": n / t_run, "agent_steps_per_s": agent_steps / t_run,
+                       "elapsed": time.perf_counter() - t_start}
+                if name == "pretrain":
+                    rec["stage"], rec["task"] = (1 if it < tcfg.perception_iters else 2), fns.tasks[int(m["task"])]
+                else:
+                    rec["low_level_steps_per_s"] = low_steps / t_run
+                jsonl.write(rec)
+            done = it + 1
+            if main_proc and (done % tcfg.ckpt_every == 0 or done == end):
+                last_ckpt = _save(ckdir, done, state, cfg, name, tcfg.keep_checkpoints)
+        return {"iterations": n, "seconds": t_run, "it_per_s": n / t_run if t_run else 0.0,
+                "agent_steps_per_s": agent_steps / t_run if t_run else 0.0,
+                "low_level_steps_per_s": low_steps / t_run if t_run else 0.0}
+
+    try:
+        if phase == "pretrain" and step < P:
+            t0 = time.perf_counter()
+            bar.write("compiling the pretraining step (one program for both stages) ...")
+            pre_c = pre_jit.lower(state, data, np.int32(1), np.int32(0), poison_array(tcfg, "pretrain")).compile()
+            timings["pretrain_compile_s"] = time.perf_counter() - t0
+            bar.write(f"compiled in {timings['pretrain_compile_s']:.0f} s")
+            bar.restart_clock()
+            timings["pretrain"] = run_phase("pretrain", step, P, pre_c,
+                                            lambda it: (np.int32(1 if it < tcfg.perception_iters else 2),))
+            step = P
+            if main_proc:
+                _save(out / "pretrained", P, state, cfg, "pretrain", 1)
+            state = fns.finetune_init(state["params"], finetune_key(state["key"]))
+            phase = "finetune"
+        if phase == "finetune" and step < P + F:
+            t0 = time.perf_counter()
+            bar.set_phase("finetune", _SHOW["finetune"])
+            bar.write("compiling the fine-tuning step (teacher + student rollouts in the MJX environment) ...")
+            fin_c = fin_jit.lower(state, data, np.int32(P), poison_array(tcfg, "finetune")).compile()
+            timings["finetune_compile_s"] = time.perf_counter() - t0
+            bar.write(f"compiled in {timings['finetune_compile_s']:.0f} s")
+            bar.restart_clock()
+            timings["finetune"] = run_phase("finetune", step, P + F, fin_c, lambda it: ())
+            step = P + F
+    finally:
+        bar.close()
+        jsonl.close()
+    final_path = latest_checkpoint(ckdir)
+
+    records = read_jsonl(out / "train.jsonl")
+    if records and main_proc:
+        plot_curves([r for r in records if "event" not in r], out / "loss_curves.png", _PANELS)
+    timings["total_s"] = time.perf_counter() - t_start
+    summary = {"final_checkpoint": final_path, "iterations": step, "timings": timings,
+               "last": {ph: next((r for r in reversed(records) if r.get("phase") == ph and "event" not in r), None)
+                        for ph in ("pretrain", "finetune")}}
+    if main_proc:
+        _write_json(out / "summary.json", summary)
+    for ph in ("pretrain", "finetune"):
+        if ph in timings:
+            t = timings[ph]
+            last = summary["last"][ph] or {}
+            shown = {k[5:]: v for k, v in last.items() if k.startswith("loss/")}
+            log(f"{ph}: {t['iterations']} iterations, {t['it_per_s']:.3f} it/s, {t['agent_steps_per_s']:.2f} agent "
+                f"steps/s (compile {timings.get(ph + '_compile_s', 0):.0f} s); last losses: "
+                f"{format_losses(shown, _SHOW[ph])}")
+    evaluate = tcfg.evaluate if evaluate is None else evaluate
+    if evaluate and main_proc:
+        params = jax.device_get(state["params"])
+        _evaluate(cfg, params, out, log)
+    log(f"run directory {out} ({time.perf_counter() - t_start:.0f} s in all)")
+    return final_path
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", required=True, help="preset name (experiments.configs)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the run directory "
+                    "(a fresh start if there is none)")
+    ap.add_argument("--out", default=None, help="run directory (default runs/NAME)")
+    ap.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    cfg = get_config(args.config, args.set)
+    try:
+        run_training(cfg, args.out, resume=args.resume, evaluate=False if args.no_eval else None,
+                     progress=not args.quiet)
+    except NonFiniteLoss as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except (FileExistsError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

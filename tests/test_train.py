@@ -1,0 +1,433 @@
+"""Training as one program (issue 7): the CLI end to end in `tiny`, checkpoints, resume after SIGKILL, the
+non-finite stop, determinism, the 2-device data-parallel step, and the pieces with independent references.
+
+Cost control (2 CPU cores): every compiled training step runs in a subprocess of the real CLI with XLA's
+cheap CPU code generation (`--xla_backend_optimization_level=0`), all sharing one persistent compilation cache,
+so the pretraining and fine-tuning programs are compiled once (reference run) and loaded from the cache by the
+later runs (same config -> same program; the fault injection is a runtime argument for that reason). The
+2-device check compiles its own program and runs concurrently with the reference run.
+
+Runs (module fixture `runs`), all `tiny` with 3 pretraining iterations (stage 1 for the first) and 2
+fine-tuning iterations:
+  ref     uninterrupted, a checkpoint after every iteration (and the initial state)
+  killed  the same config from scratch, SIGKILLed as soon as its first mid-training checkpoint exists
+  resumed `--resume` of `killed`, with a NaN injected into the student CE at iteration 4
+  dp2     one pretraining step from ref's initial checkpoint on 2 (forced host) devices
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+P_ITERS, F_ITERS = 3, 2
+OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
+             "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
+             "train.keep_checkpoints=20", "train.log_every=1"]
+NAN_ITER = 4
+PERCEPTION = ("backbone", "bev_encoder", "object_decoder", "map_decoder")
+
+
+def _env(cache: Path, devices: int = 1) -> dict:
+    env = dict(os.environ)
+    flags = FAST_XLA + (f" --xla_force_host_platform_device_count={devices}" if devices > 1 else "")
+    env.update(XLA_FLAGS=flags, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
+               PYTHONUNBUFFERED="1")
+    return env
+
+
+def _cmd(out: Path, *extra: str, resume: bool = False) -> list[str]:
+    sets = [a for o in OVERRIDES + list(extra) for a in ("--set", o)]
+    return [sys.executable, "-m", "experiments.train", "--config", "tiny", "--out", str(out), "--no-eval", "--quiet",
+            *sets] + (["--resume"] if resume else [])
+
+
+_DP2 = textwrap.dedent("""
+    import json, sys, time
+    from pathlib import Path
+    import jax, numpy as np
+    from experiments import parallel
+    from experiments.configs import get_config
+    from experiments.make_train import jit_steps, make_train
+    from experiments.train_data import load_train_data
+    from p3nav_jax.checkpoint import load_checkpoint
+    ckpt, out = Path(sys.argv[1]), Path(sys.argv[2])
+    cfg = get_config("tiny", sys.argv[3:])
+    assert len(jax.devices()) == 2, jax.devices()
+    t0 = time.time()
+    while not ckpt.is_file():           # the reference run writes it after loading the data
+        if time.time() - t0 > 900:
+            raise SystemExit("no initial checkpoint")
+        time.sleep(0.5)
+    ck = load_checkpoint(ckpt)
+    mesh = parallel.make_mesh()
+    state = parallel.replicate({"params": ck["params"], "opt": ck["opt_state"], "key": ck["extra"]["key"]}, mesh)
+    data = parallel.replicate(load_train_data(cfg), mesh)
+    fns = make_train(cfg, mesh=mesh)
+    pre, _ = jit_steps(fns, mesh)
+    args = (state, data, np.int32(1), np.int32(0), np.array([-1, -1], np.int32))
+    compiled = pre.lower(*args).compile()
+    hlo = compiled.as_text()
+    new, m = compiled(*args)
+    flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v)
+            for path, v in jax.tree_util.tree_flatten_with_path(jax.device_get(new["params"]))[0]}
+    np.savez(out / "dp2_params.npz", **flat)
+    shards = sorted({d.id for d in new["params"]["planner"]["fusion"]["w"].sharding.device_set})
+    (out / "dp2.json").write_text(json.dumps({"metrics": {k: float(v) for k, v in jax.device_get(m).items()},
+                                              "all_reduce": "all-reduce" in hlo, "param_devices": shards}))
+""")
+
+
+def _flat(tree, prefix=()):
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out.update(_flat(v, prefix + (k,)))
+        return out
+    return {prefix: np.asarray(tree)}
+
+
+def _ckpt(run: Path, step: int) -> dict:
+    from p3nav_jax.checkpoint import load_checkpoint
+    return load_checkpoint(run / "checkpoints" / f"ckpt_{step:08d}.npz")
+
+
+def _records(run: Path) -> dict[int, dict]:
+    from experiments.logging_utils import read_jsonl
+    return {r["step"]: r for r in read_jsonl(run / "train.jsonl") if "event" not in r}
+
+
+def _losses(rec: dict) -> dict:
+    return {k: v for k, v in rec.items() if k.startswith("loss/")}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("train")
+    cache = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or base / "jax_cache")
+    ref, killed = base / "ref", base / "killed"
+    timings = {}
+    t0 = time.time()
+    p_ref = subprocess.Popen(_cmd(ref), cwd=ROOT, env=_env(cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+    dp_script = base / "dp2.py"
+    dp_script.write_text(_DP2)
+    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "checkpoints" / "ckpt_00000000.npz"),
+                             str(base), *OVERRIDES], cwd=ROOT, env=_env(cache, devices=2), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    ref_log, _ = p_ref.communicate(timeout=1800)
+    timings["ref"] = time.time() - t0
+    if p_ref.returncode != 0:
+        p_dp.kill()
+        p_dp.wait()
+    assert p_ref.returncode == 0, ref_log[-4000:]
+
+    # killed: SIGKILL as soon as the first checkpoint after an iteration exists
+    t0 = time.time()
+    p = subprocess.Popen(_cmd(killed), cwd=ROOT, env=_env(cache), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    first = killed / "checkpoints" / "ckpt_00000001.npz"
+    while not first.is_file():
+        assert p.poll() is None, "the run ended before its first checkpoint"
+        assert time.time() - t0 < 900, "no checkpoint within 900 s"
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    from p3nav_jax.checkpoint import list_checkpoints
+    at_kill = list_checkpoints(killed / "checkpoints")[-1][0]
+    killed_records = _records(killed)
+    timings["killed"] = time.time() - t0
+
+    t0 = time.time()
+    p_res = subprocess.run(_cmd(killed, f"train.debug_nan_iter={NAN_ITER}", "train.debug_nan_term=ce_student",
+                                resume=True), cwd=ROOT, env=_env(cache), capture_output=True, text=True, timeout=1800)
+    timings["resumed"] = time.time() - t0
+    dp_log, _ = p_dp.communicate(timeout=1800)
+    assert p_dp.returncode == 0, dp_log[-4000:]
+    print("subprocess wall times (s):", timings)
+    return {"ref": ref, "killed": killed, "at_kill": at_kill, "killed_records": killed_records, "resumed": p_res,
+            "dp2": base, "ref_log": ref_log}
+
+
+# ---------------------------------------------------------------------------------------------- the runs
+def test_reference_run_completes_with_finite_losses(runs):
+    ref = runs["ref"]
+    recs = _records(ref)
+    assert sorted(recs) == list(range(P_ITERS + F_ITERS))
+    for r in recs.values():
+        assert all(math.isfinite(v) for v in _losses(r).values()), r
+        assert math.isfinite(r["grad_norm"])
+    assert [recs[i]["phase"] for i in range(P_ITERS + F_ITERS)] == ["pretrain"] * P_ITERS + ["finetune"] * F_ITERS
+    assert recs[0]["stage"] == 1 and all(recs[i]["stage"] == 2 for i in range(1, P_ITERS))
+    assert recs[0]["task"] == "none" and all(recs[i]["task"] in ("mlm", "sap") for i in range(1, P_ITERS))
+    # stage 1 optimises only the perception part of the intermediate losses
+    l0 = recs[0]
+    assert l0["loss/total"] == pytest.approx(l0["loss/depth"] + l0["loss/obj_cls"] + l0["loss/obj_box"]
+                                             + l0["loss/map"], rel=1e-5)
+    ft = [recs[i] for i in range(P_ITERS, P_ITERS + F_ITERS)]
+    assert any(r["grad_norm"] > 0 for r in ft), "fine-tuning never produced a gradient"
+    for r in ft:
+        assert r["loss/total"] == pytest.approx(0.2 * r["loss/ce_teacher"] + r["loss/ce_student"], rel=1e-5)
+    # run directory contents
+    cfg = json.loads((ref / "config.json").read_text())
+    assert cfg["name"] == "tiny" and cfg["train"]["pretrain_iters"] == P_ITERS
+    assert json.loads((ref / "run.json").read_text())["code_version"]
+    import cv2
+    img = cv2.imread(str(ref / "loss_curves.png"))
+    assert img is not None and img.shape[0] > 100
+    summary = json.loads((ref / "summary.json").read_text())
+    assert summary["timings"]["pretrain"]["it_per_s"] > 0 and summary["timings"]["finetune"]["agent_steps_per_s"] > 0
+    assert (ref / "pretrained" / f"ckpt_{P_ITERS:08d}.npz").is_file()
+    steps = sorted(int(p.stem.split("_")[1]) for p in (ref / "checkpoints").glob("ckpt_*.npz"))
+    assert steps == list(range(P_ITERS + F_ITERS + 1))
+
+
+def _changed(a: dict, b: dict, prefix: tuple) -> list:
+    return [k for k in a if k[:len(prefix)] == prefix and not np.array_equal(a[k], b[k])]
+
+
+def test_stage1_trains_only_the_perception_modules(runs):
+    p0, p1, p2 = (_flat(_ckpt(runs["ref"], i)["params"]) for i in range(3))
+    perception = [k for k in p0 if k[0] == "perception" and k[1] in PERCEPTION]
+    others = [k for k in p0 if k not in set(perception)]
+    assert others and all(np.array_equal(p0[k], p1[k]) for k in others), "stage 1 changed a frozen module"
+    for mod in PERCEPTION:
+        assert _changed(p0, p1, ("perception", mod)), f"{mod} did not train in stage 1"
+    # stage 2 (iteration 1) trains everything else as well
+    for top in (("planner",), ("text",), ("perception", "waypoint_decoder"), ("perception", "scene_decoder")):
+        assert _changed(p1, p2, top), f"{top} did not train in stage 2"
+
+
+def test_finetuning_updates_only_the_planner(runs):
+    before = _flat(_ckpt(runs["ref"], P_ITERS)["params"])
+    after = _flat(_ckpt(runs["ref"], P_ITERS + F_ITERS)["params"])
+    assert before.keys() == after.keys()
+    frozen = [k for k in before if k[0] != "planner"]
+    assert frozen and all(np.array_equal(before[k], after[k]) and before[k].dtype == after[k].dtype for k in frozen)
+    moved = _changed(before, after, ("planner",))
+    assert moved, "no planner parameter changed"
+    # not just weight decay: some non-decayed (rank < 2) planner leaves moved too
+    assert any(before[k].ndim < 2 for k in moved)
+
+
+def test_same_config_and_seed_give_the_same_losses(runs):
+    ref, killed = _records(runs["ref"]), runs["killed_records"]
+    assert killed, "the killed run logged nothing before its checkpoint"
+    for step, rec in killed.items():
+        assert _losses(rec) == _losses(ref[step]), step
+
+
+def test_resume_after_sigkill_continues_from_the_checkpoint(runs):
+    res, at_kill = runs["resumed"], runs["at_kill"]
+    recs = _records(runs["killed"])
+    ref = _records(runs["ref"])
+    resumed_steps = [s for s in recs if s >= at_kill]
+    assert resumed_steps and min(resumed_steps) == at_kill
+    assert f"resuming from" in res.stdout + res.stderr and f"iteration {at_kill}" in res.stdout + res.stderr
+    for s in range(NAN_ITER):
+        assert _losses(recs[s]) == _losses(ref[s]), s       # bit-identical continuation
+    # identical optimiser state and parameters at the last common checkpoint
+    a, b = _ckpt(runs["killed"], NAN_ITER), _ckpt(runs["ref"], NAN_ITER)
+    for tree in ("params", "opt_state"):
+        fa, fb = _flat(a[tree]), _flat(b[tree])
+        assert fa.keys() == fb.keys() and all(np.array_equal(fa[k], fb[k]) for k in fa), tree
+
+
+def test_non_finite_loss_stops_naming_step_and_term(runs):
+    res = runs["resumed"]
+    assert res.returncode == 3, res.stderr[-3000:]
+    assert f"non-finite loss at iteration {NAN_ITER} (finetune)" in res.stderr and "ce_student=nan" in res.stderr
+    from p3nav_jax.checkpoint import latest_checkpoint
+    last = latest_checkpoint(runs["killed"] / "checkpoints")
+    assert last.endswith(f"ckpt_{NAN_ITER:08d}.npz") and last in res.stderr
+    params = _flat(_ckpt(runs["killed"], NAN_ITER)["params"])
+    assert all(np.isfinite(v).all() for v in params.values() if v.dtype.kind == "f")
+
+
+def test_two_device_step_equals_one_device_step(runs):
+    base = runs["dp2"]
+    info = json.loads((base / "dp2.json").read_text())
+    assert info["all_reduce"] and info["param_devices"] == [0, 1]
+    ref0 = _records(runs["ref"])[0]
+    m = info["metrics"]
+    assert m["total"] == pytest.approx(ref0["loss/total"], rel=1e-5, abs=1e-6)
+    assert m["grad_norm"] == pytest.approx(ref0["grad_norm"], rel=1e-4)
+    # parameters after the step (checkpoint 1 of the reference is the same step on one device): equal up to
+    # AdamW's first update, +-lr * g / (|g| + eps), whose sign only flips for |g| ~ eps, so a tiny minority of
+    # entries may differ by up to lr (2e-5 at iteration 0: warm-up 1/5 of 1e-4)
+    p1 = _flat(_ckpt(runs["ref"], 1)["params"])
+    with np.load(base / "dp2_params.npz") as z:
+        dp = {tuple(k.split("/")): z[k] for k in z.files}
+    assert dp.keys() == p1.keys()
+    lr0 = ref0["lr"]
+    total = off = 0
+    for k in p1:
+        diff = np.abs(dp[k].astype(np.float64) - p1[k])
+        assert diff.max() <= lr0 * 1.001 + 1e-7, k
+        total += diff.size
+        off += int((diff > 1e-6).sum())
+    assert off <= 1e-3 * total, (off, total)
+
+
+# ---------------------------------------------------------------------------------- independent references
+def test_split_agent_step_is_model_observe():
+    """finetune_rollout.model_observe (perceive + plan) traces to exactly model.observe's program."""
+    import jax
+    import jax.numpy as jnp
+    from experiments.configs import get_config
+    from experiments.finetune_rollout import model_observe
+    from p3nav_jax import model as M
+
+    cfg = get_config("tiny").model
+    params = M.param_shapes(cfg)
+    b, k, h = 2, 12, 16
+    S = jax.ShapeDtypeStruct
+    obs = M.AgentObs(rgb=S((b, k, h, h, 3), jnp.float32), depth=S((b, k, h, h), jnp.float32),
+                     pose=S((b, 3), jnp.float32))
+    text = M.Instruction(hidden=S((b, 8, cfg.text_hidden), jnp.float32), mask=S((b, 8), jnp.bool_),
+                         feats=S((b, 8, cfg.d_model), jnp.float32))
+    state = jax.eval_shape(lambda: M.init_agent_state(cfg, b))
+    key = jax.random.key(0)
+    ref = jax.make_jaxpr(lambda p, s, o, t, kk: M.observe(p, s, o, t, cfg, key=kk, train=True))(
+        params, state, obs, text, key)
+    ours = jax.make_jaxpr(lambda p, s, o, t, kk: model_observe(p, s, o, t, cfg, key=kk, train=True))(
+        params, state, obs, text, key)
+    assert str(ours) == str(ref)
+
+
+def _graph(n, pos, visited, valid, adj, cur):
+    import jax.numpy as jnp
+    from p3nav_jax.graph_memory import floyd_warshall, graph_init
+    g = graph_init(n, 4)
+    g = g._replace(pos=jnp.asarray(pos, jnp.float32), valid=jnp.asarray(valid), visited=jnp.asarray(visited),
+                   adj=jnp.asarray(adj), cur=jnp.int32(cur))
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    w = np.where(adj, d, np.inf)
+    w[np.eye(n, dtype=bool) & valid[:, None]] = 0.0
+    return g._replace(dist=floyd_warshall(jnp.asarray(w, jnp.float32)))
+
+
+def test_expert_label_against_numpy_reference():
+    """argmin over choosable ghosts of graph path length + geodesic to the goal, and the STOP rules, on random
+    graphs in an open room (geodesic = Euclidean distance on a 0.1 m grid field)."""
+    import jax
+    import jax.numpy as jnp
+    from envs_mjx.env import EpisodeArrays
+    from experiments.finetune_rollout import expert_node
+
+    rng = np.random.default_rng(0)
+    res, side = 0.1, 101
+    xs = np.arange(side) * res
+    graphs, allowed, fields, poses, refs = [], [], [], [], []
+    n = 8
+    for case in range(12):
+        # positions on cell centres, where the field's bilinear lookup is exact
+        goal = np.round(rng.uniform(1, 9, 2) / res) * res
+        field = np.hypot(xs[None, :] - goal[0], xs[:, None] - goal[1]).astype(np.float32)   # [iy, ix]
+        pos = np.round(rng.uniform(0.5, 9.5, (n, 2)) / res) * res
+        pos[0] = 0
+        valid = np.ones(n, bool)
+        visited = np.zeros(n, bool)
+        visited[1:3] = True
+        cur = 1
+        if case % 4 == 0:            # agent right next to the goal
+            pos[cur] = goal + np.round(rng.uniform(-0.3, 0.3, 2) / res) * res
+        adj = np.zeros((n, n), bool)
+        for i in range(1, n):
+            for j in range(i + 1, n):
+                if rng.uniform() < 0.5 or j == i + 1:
+                    adj[i, j] = adj[j, i] = True
+        al = np.zeros(n, bool)
+        al[0] = True
+        al[3:] = rng.uniform(size=n - 3) < (0.0 if case % 6 == 5 else 0.7)
+        g = _graph(n, pos, visited, valid, adj, cur)
+        # reference (float64 numpy): Dijkstra-free all-pairs by repeated relaxation
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        w = np.where(adj, d, np.inf)
+        np.fill_diagonal(w, 0.0)
+        for k in range(n):
+            w = np.minimum(w, w[:, k, None] + w[None, k, :])
+        d_goal = np.linalg.norm(pos - goal, axis=-1)
+        here = float(np.linalg.norm(pos[cur] - goal))
+        ghost = al & ~visited & (np.arange(n) > 0)
+        cost = np.where(ghost, w[cur] + d_goal, np.inf)
+        if here <= 1.5 or not ghost.any() or (here <= 3.0 and d_goal[ghost].min() >= here):
+            want = 0
+        else:
+            want = int(np.argmin(cost))
+        graphs.append(g), allowed.append(al), fields.append(field), poses.append(pos[cur]), refs.append(want)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    G = stack(graphs)
+    B = len(graphs)
+    ep = EpisodeArrays(model={}, geom_class=None, geom_object=None, geom_bounds=None, start_pose=None, goal_xy=None,
+                       field=jnp.asarray(np.stack(fields)), field_origin=jnp.zeros((B, 2)),
+                       field_resolution=jnp.full((B,), res, jnp.float32))
+    got = expert_node(G, jnp.asarray(np.stack(allowed)), ep, jnp.asarray(np.stack(poses), jnp.float32), 1.5, 3.0)
+    assert np.asarray(got).tolist() == refs
+    assert 0 in refs and any(r > 0 for r in refs)
+
+
+def test_ground_truth_poses_against_numpy():
+    import jax.numpy as jnp
+    from experiments.make_train import ground_truth_poses
+    rng = np.random.default_rng(1)
+    B, Lp, T = 3, 6, 5
+    path = rng.uniform(0, 10, (B, Lp, 2)).astype(np.float32)
+    n = np.array([6, 3, 1])
+    mask = np.arange(Lp)[None] < n[:, None]
+    start = np.concatenate([path[:, 0], rng.uniform(-3, 3, (B, 1))], -1).astype(np.float32)
+    poses, valid = ground_truth_poses(jnp.asarray(path), jnp.asarray(mask), jnp.asarray(start), T)
+    for b in range(B):
+        for t in range(T):
+            i = min(t, n[b] - 1)
+            if i == 0:
+                want = start[b]
+            else:
+                d = path[b, i] - path[b, i - 1]
+                want = [*path[b, i], math.atan2(d[1], d[0])]
+            np.testing.assert_allclose(np.asarray(poses[t, b]), want, rtol=1e-6, atol=1e-6)
+            assert bool(valid[t, b]) == (t < n[b])
+
+
+def test_og_target_picks_the_matching_query():
+    import jax.numpy as jnp
+    from experiments.make_train import og_target
+    rng = np.random.default_rng(2)
+    B, Q, C = 4, 7, 5
+    world = rng.uniform(0, 5, (B, Q, 2)).astype(np.float32)
+    logits = rng.normal(size=(B, Q, C)).astype(np.float32)
+    t_xy = rng.uniform(0, 5, (B, 2)).astype(np.float32)
+    t_cls = rng.integers(0, C, B)
+    got = np.asarray(og_target(jnp.asarray(world), jnp.asarray(logits), jnp.asarray(t_xy), jnp.asarray(t_cls)))
+    logsig = -np.log1p(np.exp(-logits.astype(np.float64)))
+    cost = np.linalg.norm(world - t_xy[:, None], axis=-1) - logsig[np.arange(B), :, t_cls]
+    assert got.tolist() == np.argmin(cost, -1).tolist()
+
+
+def test_logging_utils(tmp_path):
+    from experiments.logging_utils import JsonlLog, code_version, plot_curves, read_jsonl
+    log = JsonlLog(tmp_path / "a.jsonl")
+    for s in range(5):
+        log.write({"step": s, "phase": "pretrain" if s < 3 else "finetune", "loss/total": 1.0 / (s + 1)})
+    log.close()
+    with open(tmp_path / "a.jsonl", "a") as f:
+        f.write('{"step": 5, "loss')                      # torn last line
+    assert [r["step"] for r in read_jsonl(tmp_path / "a.jsonl")] == [0, 1, 2, 3, 4]
+    JsonlLog(tmp_path / "a.jsonl", truncate_after=3).close()
+    assert [r["step"] for r in read_jsonl(tmp_path / "a.jsonl")] == [0, 1, 2]
+    import cv2
+    path = plot_curves(read_jsonl(tmp_path / "a.jsonl"), tmp_path / "c.png")
+    assert cv2.imread(path).shape[2] == 3
+    assert isinstance(code_version(), str) and code_version(tmp_path) == "unknown"
