@@ -66,13 +66,15 @@ def _publish(tmp: str, path) -> None:
     os.replace(tmp, path)
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
+def _atomic_write(path, write, suffix: str = "") -> None:
+    """Call write(file) on a temp file beside `path`, fsync it, then rename it over `path` (readers see the old
+    file or the new one, never a part)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         _publish(tmp, path)
@@ -80,6 +82,10 @@ def atomic_write_bytes(path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    _atomic_write(path, lambda f: f.write(data))
 
 
 def atomic_write_json(path, obj, indent: int | None = None) -> None:
@@ -87,19 +93,7 @@ def atomic_write_json(path, obj, indent: int | None = None) -> None:
 
 
 def atomic_save_npz(path, arrays: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        _publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic_write(path, lambda f: np.savez_compressed(f, **arrays), suffix=".npz")
 
 
 def hash_config(sections: dict, source_files=()) -> str:

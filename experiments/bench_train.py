@@ -1,5 +1,5 @@
 """Throughput of the compiled training steps: `python -m experiments.bench_train --config NAME [--iters N]
-[--phase pretrain|finetune|both] [--baseline] [--set key=value ...] [--json PATH]`.
+[--phase pretrain,finetune] [--baseline] [--set key=value ...] [--json PATH]`.
 
 For each phase: compile time (tracing and XLA compilation), then `iters` timed iterations (after one warm-up call) -> iterations/s, agent
 planning steps/s (episodes still running at a step's start, summed over the batch) and, for fine-tuning,
@@ -96,11 +96,15 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="tiny")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--iters", type=int, default=5)
-    ap.add_argument("--phase", default="both", choices=("pretrain", "finetune", "both"))
+    ap.add_argument("--phase", default="pretrain,finetune",
+                    help="comma-separated phases in the order to measure (pretrain, finetune; 'both' = both)")
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--baseline", action="store_true",
                     help="also measure each phase at batch 1 (the ratio column; compiles each phase twice)")
     args = ap.parse_args(argv)
+    phases = ["pretrain", "finetune"] if args.phase == "both" else args.phase.split(",")
+    if not phases or any(p not in ("pretrain", "finetune") for p in phases):
+        ap.error(f"--phase: expected a comma-separated list of pretrain, finetune (or both), got {args.phase!r}")
     cfg = get_config(args.config, args.set)
     from .build_dataset import build
     build(cfg, out_root=cfg.train.data_root, progress=False)
@@ -110,14 +114,13 @@ def main(argv=None) -> int:
     results = []
     for c in runs:
         setup = _setup(c)
-        for phase, fn in (("pretrain", bench_pretrain), ("finetune", bench_finetune)):
-            if args.phase in (phase, "both"):
-                results.append(fn(c, args.iters, setup))
-                print(json.dumps(results[-1]), flush=True)
+        for phase in phases:
+            results.append({"pretrain": bench_pretrain, "finetune": bench_finetune}[phase](c, args.iters, setup))
+            print(json.dumps(results[-1]), flush=True)
+            if args.json:       # after every phase: a run stopped at a time limit keeps what it measured
+                with open(args.json, "w") as f:
+                    json.dump(results, f, indent=1)
     print(format_table(results))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=1)
     return 0
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .attention import ffn, ffn_init
+from .attention import ffn, ffn_init, mha_init
 from .config import ModelConfig
 from .deform_attn import grid_reference_points, msda, msda_init
 from .layers import Params, dropout, layer_norm, layer_norm_init
@@ -46,6 +46,18 @@ def grid_refs(cfg: ModelConfig, batch: int) -> jax.Array:
     """(B, S*S, 2) normalised cell centres."""
     s = cfg.bev_size
     return jnp.broadcast_to(grid_reference_points(s, s), (batch, s * s, 2))
+
+
+def query_decoder_layers_init(key, cfg: ModelConfig, n_layers: int) -> Params:
+    """{'l0'..}: Deformable DETR decoder layers over the BEV grid (query self-attention, deformable
+    cross-attention from a reference point, FFN; post-norm), shared by the object and scene decoders."""
+    c, layers = cfg.d_model, {}
+    for i, k in enumerate(jax.random.split(key, max(n_layers, 1))[:n_layers]):
+        ks, kx, kf = jax.random.split(k, 3)
+        layers[f"l{i}"] = {"self_attn": mha_init(ks, c, cfg.n_heads), "ln1": layer_norm_init(c),
+                           "cross_attn": grid_msda_init(kx, cfg), "ln2": layer_norm_init(c),
+                           "ffn": ffn_init(kf, c, cfg.ffn_dim), "ln3": layer_norm_init(c)}
+    return layers
 
 
 def deform_self_layer_init(key, cfg: ModelConfig) -> Params:

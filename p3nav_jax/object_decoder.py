@@ -30,10 +30,10 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .attention import ffn, ffn_init, mha, mha_init
-from .bev_encoder import check_bev, grid_msda, grid_msda_init, residual_norm, split_key
+from .attention import ffn, mha
+from .bev_encoder import check_bev, grid_msda, query_decoder_layers_init, residual_norm, split_key
 from .config import ModelConfig
-from .layers import Params, dense, dense_init, layer_norm_init, mlp, mlp_init
+from .layers import Params, dense, dense_init, mlp, mlp_init
 from .lss import normalized_to_xy
 from .matching import masked_assignment
 
@@ -48,12 +48,7 @@ def inverse_sigmoid(x: jax.Array, eps: float = 1e-5) -> jax.Array:
 def object_decoder_init(key, cfg: ModelConfig) -> Params:
     kq, kr, kl, kc, kb = jax.random.split(key, 5)
     c = cfg.d_model
-    layers = {}
-    for i, k in enumerate(jax.random.split(kl, max(cfg.object_layers, 1))[:cfg.object_layers]):
-        ks, kx, kf = jax.random.split(k, 3)
-        layers[f"l{i}"] = {"self_attn": mha_init(ks, c, cfg.n_heads), "ln1": layer_norm_init(c),
-                           "cross_attn": grid_msda_init(kx, cfg), "ln2": layer_norm_init(c),
-                           "ffn": ffn_init(kf, c, cfg.ffn_dim), "ln3": layer_norm_init(c)}
+    layers = query_decoder_layers_init(kl, cfg, cfg.object_layers)
     cls = dense_init(kc, c, cfg.num_object_classes, init="xavier")
     cls["b"] = jnp.full((cfg.num_object_classes,), -math.log((1 - 0.01) / 0.01), jnp.float32)  # focal prior 0.01
     box = mlp_init(kb, (c, c, c, 7))

@@ -18,10 +18,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .attention import ffn, ffn_init, mha, mha_init
-from .bev_encoder import check_bev, grid_msda, grid_msda_init, residual_norm, split_key
+from .attention import ffn, mha
+from .bev_encoder import check_bev, grid_msda, query_decoder_layers_init, residual_norm, split_key
 from .config import ModelConfig
-from .layers import Params, dense, dense_init, layer_norm_init, mlp, mlp_init
+from .layers import Params, dense, dense_init, mlp, mlp_init
 from .lss import xy_to_normalized
 from .matching import masked_assignment
 
@@ -36,12 +36,7 @@ def scene_decoder_init(key, cfg: ModelConfig) -> Params:
     check_scene_sizes(cfg)
     kq, kr, kp, kl, kh = jax.random.split(key, 5)
     c = cfg.d_model
-    layers = {}
-    for i, k in enumerate(jax.random.split(kl, max(cfg.scene_layers, 1))[:cfg.scene_layers]):
-        ks, kx, kf = jax.random.split(k, 3)
-        layers[f"l{i}"] = {"self_attn": mha_init(ks, c, cfg.n_heads), "ln1": layer_norm_init(c),
-                           "cross_attn": grid_msda_init(kx, cfg), "ln2": layer_norm_init(c),
-                           "ffn": ffn_init(kf, c, cfg.ffn_dim), "ln3": layer_norm_init(c)}
+    layers = query_decoder_layers_init(kl, cfg, cfg.scene_layers)
     return {"query": jax.random.normal(kq, (cfg.num_scene_queries, 2 * c)),
             "ref": dense_init(kr, c, 2, init="xavier"), "ref_pos": mlp_init(kp, (2, c, c)),
             "layers": layers, "head": dense_init(kh, c, cfg.map_latent_dim)}

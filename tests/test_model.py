@@ -12,31 +12,10 @@ from p3nav_jax import graph_memory as gm, model, pretrain_heads, text as text_li
 from p3nav_jax.planner import planner_init
 from p3nav_jax.pretrain_heads import mlm_init, og_init
 from p3nav_jax.planner_gmc import to_agent_frame, to_world_frame
+from param_fill import fill_params
 
 CFG = get_config("tiny").model
 K, HW, L = 4, 16, 9          # views, image side, instruction length
-
-
-def fill_params(shapes, key):
-    """Generic finite parameters for a tree of ShapeDtypeStructs from one random draw: compiling the real
-    initialisers of the whole model costs about a minute on 2 loaded cores, and the step tests need any finite
-    parameters (`test_planner_and_head_init` runs the real initialisers of this issue's modules)."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(shapes)
-    flat = np.asarray(jax.random.normal(key, (sum(int(np.prod(x.shape)) for _, x in leaves),)))
-    out, off = [], 0
-    for path, x in leaves:
-        n = int(np.prod(x.shape))
-        v = flat[off:off + n].reshape(x.shape)
-        off += n
-        name = getattr(path[-1], "key", "")
-        if name == "scale":
-            v = np.ones(x.shape)
-        elif len(x.shape) >= 2:
-            v = v / np.sqrt(x.shape[0])
-        else:
-            v = 0.3 * v
-        out.append(jnp.asarray(v, x.dtype))
-    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from experiments.configs import get_config
 from p3nav_jax import fusion, graph_memory as gm, model, pretrain_heads
 from p3nav_jax.perception import Features
 from p3nav_jax.planner import planner_init, planner_inputs
+from param_fill import fill_params
 
 CFG = get_config("tiny").model
 B = 2
@@ -49,28 +50,6 @@ def make_text(key, cfg, b: int, length: int = 7):
     feats = jax.random.normal(key, (b, length, cfg.d_model))
     mask = jnp.arange(length)[None] < jnp.array([length, length - 3] * b)[:b, None]
     return model.Instruction(hidden=jnp.zeros((b, length, cfg.text_hidden)), mask=mask, feats=feats)
-
-
-def fill_params(shapes, key):
-    """Random values for a parameter tree of ShapeDtypeStructs, from one draw (compiling the real initialisers
-    costs tens of seconds on 2 loaded cores; the planner tests need only generic finite parameters): LayerNorm
-    scales 1, other leaves normal with std 1 / sqrt(fan_in) for kernels and 0.3 otherwise."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(shapes)
-    flat = np.asarray(jax.random.normal(key, (sum(int(np.prod(s.shape)) for _, s in leaves),)))
-    out, off = [], 0
-    for path, s in leaves:
-        n = int(np.prod(s.shape))
-        x = flat[off:off + n].reshape(s.shape)
-        off += n
-        name = getattr(path[-1], "key", "")
-        if name == "scale":
-            x = np.ones(s.shape)
-        elif len(s.shape) >= 2:
-            x = x / np.sqrt(s.shape[0])
-        else:
-            x = 0.3 * x
-        out.append(jnp.asarray(x, s.dtype))
-    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 @pytest.fixture(scope="module")
