@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .attention import ffn, ffn_init, mha_init
+from .attention import ffn, ffn_init, mha, mha_init
 from .config import ModelConfig
 from .deform_attn import grid_reference_points, msda, msda_init
 from .layers import Params, dropout, layer_norm, layer_norm_init
@@ -58,6 +58,23 @@ def query_decoder_layers_init(key, cfg: ModelConfig, n_layers: int) -> Params:
                            "cross_attn": grid_msda_init(kx, cfg), "ln2": layer_norm_init(c),
                            "ffn": ffn_init(kf, c, cfg.ffn_dim), "ln3": layer_norm_init(c)}
     return layers
+
+
+def query_decoder_layers(layers: Params, x: jax.Array, pos: jax.Array, ref: jax.Array, value: jax.Array,
+                         cfg: ModelConfig, n_layers: int, *, key_mask=None, key=None, train: bool = False) -> jax.Array:
+    """Apply `query_decoder_layers_init`'s layers. x (B, Q, C) content, pos (Q, C) or (B, Q, C) positional part
+    (added to the attention queries and keys, DETR-style), ref (B, Q, 2) normalised reference points, value
+    (B, S*S, C) the grid attended to, key_mask (B, Q) queries that may be attended to -> (B, Q, C)."""
+    keys = split_key(key, 4 * max(n_layers, 1))
+    drop = dict(dropout=cfg.dropout, deterministic=not train)
+    for i in range(n_layers):
+        lp, k = layers[f"l{i}"], keys[4 * i:4 * i + 4]
+        q = x + pos
+        x = residual_norm(lp["ln1"], x, mha(lp["self_attn"], q, q, cfg.n_heads, key_mask, key=k[0], **drop), k[1],
+                          cfg, train)
+        x = residual_norm(lp["ln2"], x, grid_msda(lp["cross_attn"], x + pos, ref, value, cfg), k[2], cfg, train)
+        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
+    return x
 
 
 def deform_self_layer_init(key, cfg: ModelConfig) -> Params:

@@ -30,8 +30,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .attention import ffn, mha
-from .bev_encoder import check_bev, grid_msda, query_decoder_layers_init, residual_norm, split_key
+from .bev_encoder import check_bev, query_decoder_layers, query_decoder_layers_init
 from .config import ModelConfig
 from .layers import Params, dense, dense_init, mlp, mlp_init
 from .lss import normalized_to_xy
@@ -87,14 +86,7 @@ def object_decoder(params: Params, bev: jax.Array, cfg: ModelConfig, *, key=None
     pos, tgt = jnp.split(params["query"], 2, -1)
     ref = jnp.broadcast_to(jax.nn.sigmoid(dense(params["ref"], pos)), (b, pos.shape[0], 2))
     x = jnp.broadcast_to(tgt, (b,) + tgt.shape)
-    keys = split_key(key, 4 * max(cfg.object_layers, 1))
-    drop = dict(dropout=cfg.dropout, deterministic=not train)
-    for i in range(cfg.object_layers):
-        lp, k = params["layers"][f"l{i}"], keys[4 * i:4 * i + 4]
-        q = x + pos
-        x = residual_norm(lp["ln1"], x, mha(lp["self_attn"], q, q, cfg.n_heads, key=k[0], **drop), k[1], cfg, train)
-        x = residual_norm(lp["ln2"], x, grid_msda(lp["cross_attn"], x + pos, ref, bev, cfg), k[2], cfg, train)
-        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
+    x = query_decoder_layers(params["layers"], x, pos, ref, bev, cfg, cfg.object_layers, key=key, train=train)
     logits = dense(params["cls_head"], x)
     boxes = decode_boxes(mlp(params["box_head"], x), ref, cfg)
     return x, logits, boxes, ref

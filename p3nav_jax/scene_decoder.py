@@ -18,8 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .attention import ffn, mha
-from .bev_encoder import check_bev, grid_msda, query_decoder_layers_init, residual_norm, split_key
+from .bev_encoder import check_bev, query_decoder_layers, query_decoder_layers_init
 from .config import ModelConfig
 from .layers import Params, dense, dense_init, mlp, mlp_init
 from .lss import xy_to_normalized
@@ -59,15 +58,8 @@ def scene_decoder(params: Params, mapf: jax.Array, cand_pos: jax.Array, cand_mas
     qpos = pos + mlp(params["ref_pos"], ref)
     key_mask = jnp.concatenate([cand_mask, jnp.ones((b, cfg.num_scene_queries - p), bool)], 1)
     x = jnp.broadcast_to(tgt, (b,) + tgt.shape)
-    keys = split_key(key, 4 * max(cfg.scene_layers, 1))
-    drop = dict(dropout=cfg.dropout, deterministic=not train)
-    for i in range(cfg.scene_layers):
-        lp, k = params["layers"][f"l{i}"], keys[4 * i:4 * i + 4]
-        q = x + qpos
-        h = mha(lp["self_attn"], q, q, cfg.n_heads, key_mask, key=k[0], **drop)
-        x = residual_norm(lp["ln1"], x, h, k[1], cfg, train)
-        x = residual_norm(lp["ln2"], x, grid_msda(lp["cross_attn"], x + qpos, ref, mapf, cfg), k[2], cfg, train)
-        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
+    x = query_decoder_layers(params["layers"], x, qpos, ref, mapf, cfg, cfg.scene_layers, key_mask=key_mask, key=key,
+                             train=train)
     s_hat = x[:, :p] * cand_mask[..., None]
     return s_hat, dense(params["head"], s_hat) * cand_mask[..., None]
 
