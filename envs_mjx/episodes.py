@@ -30,7 +30,7 @@ from .scene_types import GEOM_BOX, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_SPHERE, Sc
 from .scenes import yaw_of_quat
 
 __all__ = ["FAMILIES", "SPLITS", "house_id", "house_partition", "first_hit", "object_visibility",
-           "footprint_distance", "all_pairs_paths", "extract_path", "reference_actions", "HouseContext",
+           "footprint_distance", "all_pairs_paths", "extract_path", "HouseContext",
            "house_context", "PathSample", "sample_r2r", "sample_rxr", "sample_reverie", "make_episode",
            "house_episodes", "instruction_for", "MAX_VIS_RANGE"]
 
@@ -228,47 +228,12 @@ def extract_path(nxt: np.ndarray, i: int, j: int) -> list[int]:
     return path
 
 
-def reference_actions(points_xy, start_yaw: float, forward_step: float = 0.25, turn_deg: float = 15.0,
-                      max_actions: int = 10_000) -> dict:
-    """Ideal low-level actions along a polyline (VLN-CE gt form): turn toward the next point in turn_deg
-    steps until within half a turn, step forward, re-aim, until within half a step (or a step would not
-    get closer); STOP at the end. -> {'locations' (T, 2) xy after each forward step, starting with the start,
-    'actions' [0 stop, 1 forward, 2 left, 3 right], 'forward_steps', 'final_yaw'}."""
-    pts = np.asarray(points_xy, np.float64)
-    pos, yaw = pts[0].copy(), float(start_yaw)
-    turn = math.radians(turn_deg)
-    locs, actions = [pos.copy()], []
-    for target in pts[1:]:
-        while len(actions) < max_actions:
-            v = target - pos
-            dist = float(np.linalg.norm(v))
-            if dist <= forward_step / 2:
-                break
-            delta = math.remainder(math.atan2(v[1], v[0]) - yaw, 2 * math.pi)
-            if abs(delta) > turn / 2 + 1e-9:
-                actions.append(eio.ACTION_LEFT if delta > 0 else eio.ACTION_RIGHT)
-                yaw += turn if delta > 0 else -turn
-                continue
-            new = pos + forward_step * np.array([math.cos(yaw), math.sin(yaw)])
-            if np.linalg.norm(target - new) >= dist:
-                break
-            pos = new
-            locs.append(pos.copy())
-            actions.append(eio.ACTION_FORWARD)
-    actions.append(eio.ACTION_STOP)
-    return {"locations": np.array(locs), "actions": actions,
-            "forward_steps": int(sum(a == eio.ACTION_FORWARD for a in actions)), "final_yaw": yaw}
-
-
 def _gt_actions(navgraph, xy: np.ndarray, start_yaw: float, agent_cfg) -> dict:
     """Ground-truth low-level actions along a viewpoint path: `expert.reference_actions` (the environment's
-    action semantics, detours around inflated obstacles), or the same idealised kinematics here
-    (`reference_actions`) when the expert module cannot be imported."""
-    try:
-        from .expert import reference_actions as expert_actions
-    except ImportError:
-        return reference_actions(xy, start_yaw, agent_cfg.forward_step, agent_cfg.turn_angle_deg)
-    return expert_actions(navgraph, xy, agent_cfg, start_yaw=start_yaw)
+    action semantics, detours around inflated obstacles)."""
+    from .expert import reference_actions      # imported here: expert pulls in the MJX environment
+
+    return reference_actions(navgraph, xy, agent_cfg, start_yaw=start_yaw)
 
 
 # ------------------------------------------------------------------------------------ per house

@@ -5,7 +5,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import episodes as E
+from envs_mjx import episodes as E, expert
+from envs_mjx.config import AgentConfig
 from envs_mjx import episodes_io as eio
 from envs_mjx import instructions as I
 from envs_mjx import mjcf
@@ -229,7 +230,7 @@ def test_reference_actions_reach_every_waypoint():
     for _ in range(20):
         pts = np.cumsum(rng.uniform(-2.5, 2.5, (5, 2)), axis=0)
         yaw = rng.uniform(-math.pi, math.pi)
-        ref = E.reference_actions(pts, yaw, 0.25, 15.0)
+        ref = expert.reference_actions(None, pts, AgentConfig(forward_step=0.25, turn_angle_deg=15.0), start_yaw=yaw)
         assert ref["actions"][-1] == eio.ACTION_STOP and eio.ACTION_STOP not in ref["actions"][:-1]
         locs = _replay(pts[0], yaw, ref["actions"], 0.25, 15.0)
         np.testing.assert_allclose(locs, ref["locations"], atol=1e-9)
