@@ -9,7 +9,9 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
   summary.json (timings: iterations/s and agent planning steps/s per phase) and eval.md;
 - iterations are counted globally: pretraining 0 .. P-1, fine-tuning P .. P+F-1; a checkpoint named N holds the
   state after N iterations (params, AdamW state, PRNG key, phase), written every `train.ckpt_every` iterations,
-  at the end of pretraining and at the end;
+  at the end of pretraining and at the end; a phase cut short by its wall-clock budget (`train.pretrain_seconds`,
+  `train.finetune_seconds`) ends with a checkpoint under the phase-end name that records `iterations_run` (of
+  that phase);
 - `--resume` continues from the last complete checkpoint; the state, data and mini-batch draws are pure
   functions of it, so the resumed run computes exactly the losses the uninterrupted run would (a SIGKILL loses
   at most the iterations since that checkpoint). Without `--resume` an existing run directory with checkpoints
@@ -87,9 +89,11 @@ def _floats(metrics: dict) -> dict:
     return {k: float(np.asarray(v)) for k, v in jax.device_get(metrics).items()}
 
 
-def _save(ckdir, step, state, cfg, phase, keep):
-    return save_checkpoint(ckdir, step, state["params"], state["opt"], to_dict(cfg), keep=keep,
-                           extra={"key": state["key"], "phase": phase})
+def _save(ckdir, step, state, cfg, phase, keep, iterations_run=None):
+    extra = {"key": state["key"], "phase": phase}
+    if iterations_run is not None:          # a phase cut by its time budget (train.*_seconds)
+        extra["iterations_run"] = int(iterations_run)
+    return save_checkpoint(ckdir, step, state["params"], state["opt"], to_dict(cfg), keep=keep, extra=extra)
 
 
 def _check_resume_config(stored: dict, cfg) -> None:
@@ -186,10 +190,11 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     timings = {}
     last_ckpt = latest_checkpoint(ckdir)
 
-    def run_phase(name, start, end, compiled, extra_args):
+    def run_phase(name, start, end, compiled, extra_args, budget_s):
         nonlocal state, last_ckpt
         poison = poison_array(tcfg, name)
         t_run, agent_steps, low_steps, n = 0.0, 0.0, 0.0, 0
+        stopped_early, first = False, (0 if name == "pretrain" else P)
         for it in range(start, end):
             t0 = time.perf_counter()
             state, metrics = compiled(state, data, *extra_args(it), np.int32(it), poison)
@@ -207,8 +212,9 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                 bar.close()
                 raise NonFiniteLoss(it, name, {**losses, "grad_norm": m["grad_norm"]}, last_ckpt)
             bar.update(1, losses)
-            if it == start or (it + 1) % tcfg.log_every == 0 or it + 1 == end:
-                rec = {"step": it, "phase": name, "iter": it - (0 if name == "pretrain" else P),
+            over_budget = budget_s > 0 and t_run >= budget_s and it + 1 < end
+            if it == start or (it + 1) % tcfg.log_every == 0 or it + 1 == end or over_budget:
+                rec = {"step": it, "phase": name, "iter": it - first,
                        **{f"loss/{k}": v for k, v in losses.items()}, **stats, "lr": m["lr"],
                        "grad_norm": m["grad_norm"],
                        "agent_steps": m.get("agent_steps", 0.0), "seconds": dt,
@@ -220,11 +226,20 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                     rec["low_level_steps_per_s"] = low_steps / t_run
                 jsonl.write(rec)
             done = it + 1
+            if over_budget:
+                stopped_early = True
+                jsonl.write({"step": it, "phase": name, "event": "time_budget", "iterations_run": done - first,
+                             "seconds": t_run, "budget_s": budget_s})
+                bar.write(f"{name}: time budget of {budget_s:g} s reached after {done - first} iterations; the "
+                          f"phase ends here (checkpoint {end})")
+                if main_proc:
+                    last_ckpt = _save(ckdir, end, state, cfg, name, tcfg.keep_checkpoints, iterations_run=done - first)
+                break
             if main_proc and (done % tcfg.ckpt_every == 0 or done == end):
                 last_ckpt = _save(ckdir, done, state, cfg, name, tcfg.keep_checkpoints)
         return {"iterations": n, "seconds": t_run, "it_per_s": n / t_run if t_run else 0.0,
                 "agent_steps_per_s": agent_steps / t_run if t_run else 0.0,
-                "low_level_steps_per_s": low_steps / t_run if t_run else 0.0}
+                "low_level_steps_per_s": low_steps / t_run if t_run else 0.0, "stopped_early": stopped_early}
 
     try:
         if phase == "pretrain" and step < P:
@@ -235,7 +250,8 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             bar.write(f"compiled in {timings['pretrain_compile_s']:.0f} s")
             bar.restart_clock()
             timings["pretrain"] = run_phase("pretrain", step, P, pre_c,
-                                            lambda it: (np.int32(1 if it < tcfg.perception_iters else 2),))
+                                            lambda it: (np.int32(1 if it < tcfg.perception_iters else 2),),
+                                            tcfg.pretrain_seconds)
             step = P
             if main_proc:
                 _save(out / "pretrained", P, state, cfg, "pretrain", 1)
@@ -249,7 +265,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             timings["finetune_compile_s"] = time.perf_counter() - t0
             bar.write(f"compiled in {timings['finetune_compile_s']:.0f} s")
             bar.restart_clock()
-            timings["finetune"] = run_phase("finetune", step, P + F, fin_c, lambda it: ())
+            timings["finetune"] = run_phase("finetune", step, P + F, fin_c, lambda it: (), tcfg.finetune_seconds)
             step = P + F
     finally:
         bar.close()

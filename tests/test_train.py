@@ -150,15 +150,22 @@ def runs(tmp_path_factory):
     killed_records = _records(killed)
     timings["killed"] = time.time() - t0
 
+    # budget: both phases cut by a tiny wall-clock budget after their first iteration (programs from the cache)
+    budget = base / "budget"
+    p_budget = subprocess.Popen(_cmd(budget, "train.pretrain_seconds=1e-6", "train.finetune_seconds=1e-6"), cwd=ROOT,
+                                env=_env(cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     t0 = time.time()
     p_res = subprocess.run(_cmd(killed, f"train.debug_nan_iter={NAN_ITER}", "train.debug_nan_term=ce_student",
                                 resume=True), cwd=ROOT, env=_env(cache), capture_output=True, text=True, timeout=1800)
     timings["resumed"] = time.time() - t0
+    budget_log, _ = p_budget.communicate(timeout=1800)
+    assert p_budget.returncode == 0, budget_log[-4000:]
+    timings["budget"] = time.time() - t0
     dp_log, _ = p_dp.communicate(timeout=1800)
     assert p_dp.returncode == 0, dp_log[-4000:]
     print("subprocess wall times (s):", timings)
     return {"ref": ref, "killed": killed, "at_kill": at_kill, "killed_records": killed_records, "resumed": p_res,
-            "dp2": base, "ref_log": ref_log}
+            "dp2": base, "ref_log": ref_log, "budget": budget, "budget_log": budget_log}
 
 
 # ---------------------------------------------------------------------------------------------- the runs
@@ -254,6 +261,22 @@ def test_non_finite_loss_stops_naming_step_and_term(runs):
     assert last.endswith(f"ckpt_{NAN_ITER:08d}.npz") and last in res.stderr
     params = _flat(_ckpt(runs["killed"], NAN_ITER)["params"])
     assert all(np.isfinite(v).all() for v in params.values() if v.dtype.kind == "f")
+
+
+def test_time_budget_ends_each_phase_with_a_complete_checkpoint(runs):
+    from experiments.logging_utils import read_jsonl
+    from p3nav_jax.checkpoint import list_checkpoints
+    run, ref = runs["budget"], _records(runs["ref"])
+    recs = _records(run)
+    assert sorted(recs) == [0, P_ITERS], runs["budget_log"][-3000:]       # one iteration per phase
+    assert _losses(recs[0]) == _losses(ref[0])
+    events = [r for r in read_jsonl(run / "train.jsonl") if r.get("event") == "time_budget"]
+    assert [(e["phase"], e["iterations_run"]) for e in events] == [("pretrain", 1), ("finetune", 1)]
+    steps = [s for s, _ in list_checkpoints(run / "checkpoints")]
+    assert steps == [0, P_ITERS, P_ITERS + F_ITERS]
+    assert _ckpt(run, P_ITERS)["extra"]["iterations_run"] == 1
+    assert _ckpt(run, P_ITERS + F_ITERS)["extra"]["iterations_run"] == 1
+    assert "time budget" in runs["budget_log"]
 
 
 def test_two_device_step_equals_one_device_step(runs):

@@ -45,6 +45,14 @@ class TrainConfig:
     expert_stop_radius: float = 1.5      # the expert says STOP within this geodesic distance of the goal
     max_hops: int = 8                    # graph hops executed per planning step (continuous and discrete)
     remat: bool = True                   # jax.checkpoint around every planning step (memory bound)
+    # ------------------------------------------------------------------ wall-clock budgets (0: none)
+    # Seconds of a phase's iterations (compilation excluded) after which the phase ends early, for runs that
+    # must fit a fixed machine lease. The cut phase counts as complete: its last checkpoint carries the
+    # phase-end name (pretrain_iters, or pretrain_iters + finetune_iters) and records `iterations_run`; its
+    # learning-rate schedule, planned for the full phase, is cut short. Set perception_iters below what the
+    # budget allows if stage 2 should run.
+    pretrain_seconds: float = 0.0
+    finetune_seconds: float = 0.0
     # ------------------------------------------------------------------ logging, checkpoints
     log_every: int = 50                  # JSONL records / progress-bar refresh
     ckpt_every: int = 2_000
