@@ -153,6 +153,24 @@ def test_padding_invariance_unit_norm_and_semantics(pretrained, fns):
 
 
 # --------------------------------------------------------------------------------------------- loading
+def test_half_size_copy_loads_and_embeds_close_to_the_original(pretrained, fns, tmp_path):
+    from experiments.pack_text_model import pack
+
+    params, tok = pretrained
+    pkg, err = pack(tmp_path)
+    assert 0 < err < 1e-3
+    half, tok2 = text.load_pretrained(folder=pkg / "model")
+    assert jax.tree.structure(half) == jax.tree.structure(params)
+    assert all(a.dtype == b.dtype == jnp.float32 for a, b in zip(jax.tree.leaves(half), jax.tree.leaves(params)))
+    ids, mask = _batch(tok, NAV)
+    assert np.array_equal(np.asarray(_batch(tok2, NAV)[0]), np.asarray(ids))
+    _, emb = fns
+    e, e_half = np.asarray(emb(params, ids, mask)), np.asarray(emb(half, ids, mask))
+    assert np.max(np.abs(e - e_half)) < 5e-3 and np.min(np.sum(e * e_half, -1)) > 0.9999
+    with pytest.raises(FileExistsError):
+        pack(tmp_path)
+
+
 def test_loader_errors_name_the_missing_file_or_key(pretrained, tmp_path):
     src = text.model_dir()
     for f in ("config.json", "tokenizer.json"):
