@@ -50,6 +50,8 @@ def _device() -> str:
 # ----------------------------------------------------------------------------------------- env
 def _env_arguments(p: argparse.ArgumentParser):
     p.add_argument("--config", default="tiny", help="config preset whose env section (houses, agent) is used")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. env.agent.solver_iterations=2")
     p.add_argument("--batch", default="1,8,64", help="comma-separated batch sizes")
     p.add_argument("--views", type=int, default=12)
     p.add_argument("--hw", type=int, default=64, help="height = width of every view")
@@ -68,7 +70,7 @@ def _env_setup(args):
     from envs_mjx.scenes import generate_house
     from experiments.configs import get_config
 
-    cfg = get_config(args.config).env
+    cfg = get_config(args.config, args.set).env
     cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, num_views=args.views, height=args.hw,
                                                               width=args.hw))
     env = NavEnv(cfg)
@@ -148,7 +150,7 @@ def _run_env(args) -> dict:
             row["render"].update(loop_renders_per_s=b / run, batched_vs_loop=row["render"]["renders_per_s"] / (b / run))
         results.append(row)
         _print_row(row)
-    out = dict(benchmark="env", device=_device(), config=args.config, views=args.views, hw=args.hw,
+    out = dict(benchmark="env", device=_device(), config=args.config, overrides=args.set, views=args.views, hw=args.hw,
                actions_per_call=n_act, substeps_per_action=cfg.agent.physics_substeps,
                geoms=int(env.mj_model.ngeom), results=results)
     if args.out:

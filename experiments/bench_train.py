@@ -1,10 +1,12 @@
 """Throughput of the compiled training steps: `python -m experiments.bench_train --config NAME [--iters N]
 [--phase pretrain,finetune] [--baseline] [--set key=value ...] [--json PATH]`.
 
-For each phase: compile time (tracing and XLA compilation), then `iters` timed iterations (after one warm-up call) -> iterations/s, agent
-planning steps/s (episodes still running at a step's start, summed over the batch) and, for fine-tuning,
-low-level environment actions/s. The steps are exactly the trainer's (`make_train` + `jit_steps`), on every
-local device. `bench_pretrain` / `bench_finetune` return the figures as dicts (`experiments.bench` style).
+For each phase: compile time (tracing and XLA compilation), then `iters` timed iterations (after one warm-up
+call) -> iterations/s, agent planning steps/s (episodes still running at a step's start, summed over the batch)
+and, for fine-tuning, low-level environment actions/s. The steps are exactly the trainer's (`make_train` +
+`jit_steps`), on every local device, from freshly initialised parameters (an untrained policy stops early, so
+fine-tuning agent steps per iteration are fewer than in a trained run). `bench_pretrain` / `bench_finetune`
+return the figures as dicts (`experiments.bench` style); the table goes to stdout, the JSON to --json.
 """
 from __future__ import annotations
 
