@@ -4,8 +4,8 @@
 For each phase: compile time (tracing and XLA compilation), then `iters` timed iterations (after one warm-up
 call) -> iterations/s, agent planning steps/s (episodes still running at a step's start, summed over the batch)
 and, for fine-tuning, low-level environment actions/s. The steps are exactly the trainer's (`make_train` +
-`jit_steps`), on every local device, from freshly initialised parameters (an untrained policy stops early, so
-fine-tuning agent steps per iteration are fewer than in a trained run). `bench_pretrain` / `bench_finetune`
+`jit_steps`), on every local device, from freshly initialised parameters (fine-tuning agent steps per iteration
+depend on when the policy stops, so they differ from a trained run's). `bench_pretrain` / `bench_finetune`
 return the figures as dicts (`experiments.bench` style); the table goes to stdout, the JSON to --json.
 """
 from __future__ import annotations
