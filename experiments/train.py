@@ -16,7 +16,8 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
   functions of it, so the resumed run computes exactly the losses the uninterrupted run would (a SIGKILL loses
   at most the iterations since that checkpoint). Without `--resume` an existing run directory with checkpoints
   is an error, never silently overwritten;
-- a non-finite loss or gradient stops the run with a message naming the iteration and the loss terms (exit
+- a bad config key or value, an existing run directory or a resume config mismatch exit with status 2 and a
+  message; a non-finite loss or gradient stops the run with a message naming the iteration and the loss terms (exit
   status 3); the compiled step has already refused the update and no checkpoint is written after it, so the
   last checkpoint is the last good state;
 - with several devices the mini-batch is sharded over all of them (`experiments.parallel`), multi-host when
@@ -43,7 +44,7 @@ from p3nav_jax.checkpoint import (CheckpointError, latest_checkpoint, list_check
                                   save_checkpoint)
 
 from . import parallel
-from .configs import get_config, to_dict
+from .configs import ConfigError, get_config, to_dict
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
 __all__ = ["NonFiniteLoss", "run_training", "main", "RESUME_COMPARE", "finetune_key"]
@@ -110,6 +111,20 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+_ROW_NAMES = {"model": "P3Nav", "random": "Random waypoints", "forward": "Forward until blocked",
+              "expert": "Expert (geodesic oracle)"}
+
+
+def _eval_policies(cfg) -> tuple[str, ...]:
+    """('model', *eval.train_baselines), checked against experiments.rollout.POLICIES."""
+    from .rollout import POLICIES
+    bad = [b for b in cfg.eval.train_baselines if b not in POLICIES or b == "model"]
+    if bad:
+        raise ConfigError(f"eval.train_baselines: {bad} are not baselines; expected a tuple of "
+                         f"{[p for p in POLICIES if p != 'model']}")
+    return ("model",) + tuple(cfg.eval.train_baselines)
+
+
 def _evaluate(cfg, params, out: Path, log) -> str | None:
     """The evaluation issue's metric table for the trained family, or a message when it is not in yet."""
     try:
@@ -117,8 +132,8 @@ def _evaluate(cfg, params, out: Path, log) -> str | None:
     except ImportError as e:
         log(f"evaluation is not in yet (experiments.evaluate: {e}); skipping the metric table")
         return None
-    results, _ = evaluate(cfg, params, cfg.eval.split, families=(cfg.train.family,), policies=("model",),
-                          progress=False)
+    results, _ = evaluate(cfg, params, cfg.eval.split, families=(cfg.train.family,), policies=_eval_policies(cfg),
+                          progress=False, name_of=lambda p: _ROW_NAMES.get(p, p))
     md = format_tables(results)
     (out / "eval.md").write_text(md)
     log(md)
@@ -136,6 +151,9 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     parallel.maybe_initialize_distributed()
     t_start = time.perf_counter()
     tcfg = cfg.train
+    evaluate = tcfg.evaluate if evaluate is None else evaluate
+    if evaluate:
+        _eval_policies(cfg)             # a bad baseline name fails now, not after training
     P, F = int(tcfg.pretrain_iters), int(tcfg.finetune_iters)
     out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
     ckdir = out / "checkpoints"
@@ -289,7 +307,6 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             log(f"{ph}: {t['iterations']} iterations, {t['it_per_s']:.3f} it/s, {t['agent_steps_per_s']:.2f} agent "
                 f"steps/s (compile {timings.get(ph + '_compile_s', 0):.0f} s); last losses: "
                 f"{format_losses(shown, _SHOW[ph])}")
-    evaluate = tcfg.evaluate if evaluate is None else evaluate
     if evaluate and main_proc:
         params = jax.device_get(state["params"])
         _evaluate(cfg, params, out, log)
@@ -311,14 +328,14 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    cfg = get_config(args.config, args.set)
     try:
+        cfg = get_config(args.config, args.set)
         run_training(cfg, args.out, resume=args.resume, evaluate=False if args.no_eval else None,
                      progress=not args.quiet)
     except NonFiniteLoss as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
-    except (FileExistsError, CheckpointError) as e:
+    except (ConfigError, FileExistsError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

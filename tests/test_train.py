@@ -454,3 +454,14 @@ def test_logging_utils(tmp_path):
     path = plot_curves(read_jsonl(tmp_path / "a.jsonl"), tmp_path / "c.png")
     assert cv2.imread(path).shape[2] == 3
     assert isinstance(code_version(), str) and code_version(tmp_path) == "unknown"
+
+
+def test_cli_config_errors_exit_2_without_touching_disk(tmp_path, capsys):
+    from experiments.train import main
+    out = tmp_path / "run"
+    assert main(["--config", "tiny", "--set", "train.no_such_key=1", "--out", str(out)]) == 2
+    assert "unknown config key 'train.no_such_key'" in capsys.readouterr().err
+    assert main(["--config", "tiny", "--set", "eval.train_baselines=random,oracle", "--out", str(out)]) == 2
+    assert "eval.train_baselines: ['oracle']" in capsys.readouterr().err
+    assert main(["--config", "no_such_preset", "--out", str(out)]) == 2
+    assert not out.exists()

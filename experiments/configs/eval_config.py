@@ -29,4 +29,7 @@ class EvalConfig:
     random_min_distance: float = 0.5     # BridgeGap waypoint range 0.5 .. 3.25 m
     random_max_distance: float = 3.25
     seed: int = 0                        # key of the random baseline (and of anything sampled)
+    # reference rows printed beside the trained model at the end of a training run (rollout.POLICIES other than
+    # 'model'): the random-waypoint lower bound and the geodesic expert's upper bound; () for the model alone
+    train_baselines: tuple[str, ...] = ("random", "expert")
     out_dir: str = "runs"                # evaluation outputs go to {out_dir}/{config name}/eval
