@@ -10,30 +10,16 @@ from envs_mjx.config import AgentConfig
 from envs_mjx import episodes_io as eio
 from envs_mjx import instructions as I
 from envs_mjx import mjcf
-from envs_mjx.navgraph import build_navgraph, shortest_viewpoint_path
-from envs_mjx.scenes import generate_house
+from envs_mjx.navgraph import shortest_viewpoint_path
 from experiments.configs import get_config
+from tiny_houses import navigable_houses
 
 CFG = get_config("tiny")
 
 
-def _houses(n):
-    out, seed = [], 0
-    while len(out) < n and seed < 40:
-        scene = generate_house(seed, CFG.env.scene)
-        try:
-            nav = build_navgraph(scene, agent_radius=CFG.env.agent.radius)
-        except (ValueError, IndexError):
-            seed += 1
-            continue
-        out.append(E.house_context(scene, nav, CFG.env.agent.camera_height))
-        seed += 1
-    return out
-
-
 @pytest.fixture(scope="module")
 def ctxs():
-    return _houses(4)
+    return [E.house_context(scene, nav, CFG.env.agent.camera_height) for scene, nav in navigable_houses(CFG, 4)]
 
 
 def _mj_model(scene):

@@ -6,9 +6,8 @@ import pytest
 
 from envs_mjx import episodes as E
 from envs_mjx import instructions as I
-from envs_mjx.navgraph import build_navgraph
-from envs_mjx.scenes import generate_house
 from experiments.configs import get_config
+from tiny_houses import navigable_houses
 
 CFG = get_config("tiny")
 
@@ -16,16 +15,9 @@ CFG = get_config("tiny")
 @pytest.fixture(scope="module")
 def episodes():
     """(ctx, family, sample, text) over several tiny houses, every family and split."""
-    out, seed, houses = [], 0, 0
-    while houses < 5 and seed < 40:
-        scene = generate_house(seed, CFG.env.scene)
-        seed += 1
-        try:
-            nav = build_navgraph(scene, agent_radius=CFG.env.agent.radius)
-        except (ValueError, IndexError):
-            continue
+    out = []
+    for scene, nav in navigable_houses(CFG, 5):
         ctx = E.house_context(scene, nav, CFG.env.agent.camera_height)
-        houses += 1
         for fam in E.FAMILIES:
             for splits in (("train", "val_seen"), ("val_unseen",)):
                 for items in E.house_episodes(ctx, fam, splits, CFG.data, seed=11).values():

@@ -10,10 +10,9 @@ import pytest
 
 from envs_mjx import instructions as I
 from envs_mjx import targets as T
-from envs_mjx.navgraph import build_navgraph
 from envs_mjx.scene_types import CLASS_ID, NUM_CLASSES, OBJECT_CLASSES
-from envs_mjx.scenes import generate_house
 from experiments.configs import get_config
+from tiny_houses import navigable_houses
 
 CFG = get_config("tiny")
 SPEC = T.target_spec(CFG.model, CFG.data, CFG.env.scene)
@@ -21,16 +20,8 @@ SPEC = T.target_spec(CFG.model, CFG.data, CFG.env.scene)
 
 @pytest.fixture(scope="module")
 def houses():
-    out, seed = [], 0
-    while len(out) < 2:
-        scene = generate_house(seed, CFG.env.scene)
-        seed += 1
-        try:
-            nav = build_navgraph(scene, agent_radius=CFG.env.agent.radius)
-        except (ValueError, IndexError):
-            continue
-        out.append((scene, nav, T.build_pose_grid(scene, SPEC, CFG.data)))
-    return out
+    return [(scene, nav, T.build_pose_grid(scene, SPEC, CFG.data))
+            for scene, nav in navigable_houses(CFG, 2, max_seed=None)]
 
 
 @pytest.fixture(scope="module")
