@@ -20,6 +20,7 @@ from envs_mjx.config import AgentConfig, EnvConfig, RenderConfig, SceneConfig
 from envs_mjx.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, NavEnv, stack_episodes
 from envs_mjx.scene_types import CLASS_ID, GEOM_BOX, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_SPHERE
 from envs_mjx.scenes import generate_house
+from reference_geometry import quat_mat
 
 TINY = SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12,
                    max_capsules=12, max_ellipsoids=12, max_objects=40, max_viewpoints=48)
@@ -29,13 +30,6 @@ B, T = 3, 700
 
 
 # ------------------------------------------------------------------------ float64 reference geometry
-def _quat_mat(q):
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def _ellipsoid_distance(p, a):
     """Distance of local points (N, 3) to an ellipsoid of semi-axes a (0 inside), by bisection on the
     Lagrange parameter of the closest point x_i = a_i^2 p_i / (t + a_i^2)."""
@@ -52,7 +46,7 @@ def _ellipsoid_distance(p, a):
 
 def point_distance(gtype, pos, quat, size, pts):
     """(N,) Euclidean distance from world points (N, 3) to one primitive (0 inside)."""
-    lp = (np.asarray(pts, float) - pos) @ _quat_mat(quat)
+    lp = (np.asarray(pts, float) - pos) @ quat_mat(quat)
     if gtype == GEOM_BOX:
         return np.linalg.norm(np.maximum(np.abs(lp) - size[:3], 0), axis=1)
     if gtype == GEOM_SPHERE:
@@ -161,7 +155,7 @@ def test_capsule_box_contacts_vs_segment_distance():
     ang = rng.uniform(-np.pi, np.pi, n)
     rad = np.hypot(size[:, 0], size[:, 1]) * rng.uniform(0.3, 1.3, n)
     cxy = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
-    mats = np.stack([_quat_mat(q) for q in quat])
+    mats = np.stack([quat_mat(q) for q in quat])
     box = mesh.box(GeomInfo(jnp.asarray(np.stack([0 * yaw, 0 * yaw, bz], 1), jnp.float32),
                             jnp.asarray(mats, jnp.float32), jnp.asarray(size, jnp.float32)))
     cap = GeomInfo(jnp.asarray(np.concatenate([cxy, np.full((n, 1), zc)], 1), jnp.float32),

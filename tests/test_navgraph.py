@@ -18,6 +18,7 @@ from envs_mjx.navgraph import (build_navgraph, build_occupancy, distance_field, 
                                grid_path, path_length, shortest_viewpoint_path)
 from envs_mjx.scenes import generate_house
 from envs_mjx.topdown import draw_topdown
+from reference_geometry import quat_mat
 
 TINY = SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12,
                    max_capsules=12, max_ellipsoids=12, max_objects=40, max_viewpoints=48)
@@ -61,11 +62,6 @@ def _grid_graph(free):
 # ------------------------------------------------------------------------------------------------
 # occupancy
 # ------------------------------------------------------------------------------------------------
-def _quat_yaw_matrix(q):
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z)], [2 * (x * y + w * z), 1 - 2 * (x * x + z * z)]])
-
-
 def _direct_distance(scene, pts, agent_height=1.5):
     """(N,) float64 distance from xy points to the nearest obstacle footprint, written independently:
     boxes by distances to polygon edges (0 inside), spheres / capsules as discs, ellipsoids by their
@@ -79,7 +75,7 @@ def _direct_distance(scene, pts, agent_height=1.5):
         if t in (2, 3):
             d = np.maximum(np.linalg.norm(pts - p[:2], axis=1) - s[0], 0.0)
         else:
-            R = _quat_yaw_matrix(scene.geom_quat[g])
+            R = quat_mat(scene.geom_quat[g])[:2, :2]
             loc = np.array([[-s[0], -s[1]], [s[0], -s[1]], [s[0], s[1]], [-s[0], s[1]]])
             poly = p[:2] + loc @ R.T
             inside = np.ones(len(pts), bool)

@@ -14,6 +14,7 @@ from envs_mjx.export import export_scene, labelled_point_cloud, scene_to_trimesh
 from envs_mjx.scene_types import (CLASS_ID, OBJECT_CLASSES, ROOM_TYPES, SEMANTIC_CLASSES, STRUCTURE_CLASSES,
                                   slot_types)
 from envs_mjx.scenes import generate_house
+from reference_geometry import quat_mat
 
 TINY = SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12,
                    max_capsules=12, max_ellipsoids=12, max_objects=40, max_viewpoints=48)
@@ -39,13 +40,6 @@ def _all(tiny, paper):
 # ------------------------------------------------------------------------------------------------
 # independent float64 geometry written for the tests
 # ------------------------------------------------------------------------------------------------
-def _rotmat(q):
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def _geom_z(scene, g):
     t, p, s = scene.geom_type[g], scene.geom_pos[g], scene.geom_size[g]
     half = {6: s[2], 2: s[0], 3: s[0] + s[1], 4: s[2]}[int(t)]
@@ -55,7 +49,7 @@ def _geom_z(scene, g):
 def _geom_polygon(scene, g, n_round=24):
     """Counter-clockwise xy footprint polygon of a geom (rotation from the quaternion matrix)."""
     t, p, s = int(scene.geom_type[g]), scene.geom_pos[g], scene.geom_size[g]
-    R = _rotmat(scene.geom_quat[g])[:2, :2]
+    R = quat_mat(scene.geom_quat[g])[:2, :2]
     if t in (2, 3):
         a = np.linspace(0, 2 * np.pi, n_round, endpoint=False)
         loc = np.stack([s[0] * np.cos(a), s[0] * np.sin(a)], -1)
@@ -368,7 +362,7 @@ def export_scene_(tiny_scenes):
 
 def _inside_geom(sc, g, pts, tol):
     """Points (N, 3) inside (or within tol of) geom g, by the geom's own implicit equation."""
-    R = _rotmat(sc.geom_quat[g])
+    R = quat_mat(sc.geom_quat[g])
     loc = (pts - sc.geom_pos[g]) @ R
     s = sc.geom_size[g]
     t = int(sc.geom_type[g])
