@@ -46,21 +46,16 @@ from envs_mjx.targets import target_spec, waypoint_targets
 from p3nav_jax import model as model_lib
 from p3nav_jax import text as text_lib
 from p3nav_jax.graph_memory import STOP, GraphMemory, ghosts
-from p3nav_jax.model import AgentObs, AgentState, Instruction, StepOutput
+from p3nav_jax.model import AgentObs, AgentState, Instruction, StepOutput, step_keys
 from p3nav_jax.perception import Features, perceive_and_predict
 from p3nav_jax.planner import project_text
 from p3nav_jax.pretrain_heads import og_logits
 
-__all__ = ["step_keys", "perceive", "plan", "model_observe", "external_waypoints", "agent_obs", "node_geodesics",
+__all__ = ["perceive", "plan", "model_observe", "external_waypoints", "agent_obs", "node_geodesics",
            "expert_node", "execute", "stop_episodes", "node_ce", "RolloutOut", "finetune_rollout", "rollout_agent_steps"]
 
 
 # --------------------------------------------------------------------------------- the agent step, split
-def step_keys(key):
-    """(perception key, planner key, OG key): the split `model.observe` makes of its key."""
-    return (None,) * 3 if key is None else tuple(jax.random.split(key, 3))
-
-
 def perceive(params, obs, cfg, *, key=None, train: bool = False) -> Features:
     """Model I on one step's observation (model.observe step 1); `key` is the perception key of `step_keys`."""
     return perceive_and_predict(params["perception"], obs, cfg, key=key, train=train)

@@ -176,12 +176,17 @@ def plan(planner_params: Params, graph: GraphMemory, feats: Features, pose: jax.
     return graph, inputs, cand_node, cand_world, scores
 
 
+def step_keys(key):
+    """(perception key, planner key, OG key) of one `observe` call (all None without a key)."""
+    return (None,) * 3 if key is None else tuple(jax.random.split(key, 3))
+
+
 def observe(params: Params, agent_state: AgentState, obs: Any, text: Instruction, cfg: ModelConfig, *, key=None,
             train: bool = False) -> tuple[AgentState, StepOutput]:
     """Steps 1-4 of the module docstring: perceive, update the graph, score. The action fields of the output are
     placeholders until `act`."""
-    b = _check_obs(obs, text, agent_state)
-    k_pp, k_pl, k_og = (None,) * 3 if key is None else tuple(jax.random.split(key, 3))
+    _check_obs(obs, text, agent_state)
+    k_pp, k_pl, k_og = step_keys(key)
     pose = obs.pose.astype(jnp.float32)
     feats = perceive_and_predict(params["perception"], obs, cfg, key=k_pp, train=train)
     graph, inputs, cand_node, cand_world, scores = plan(params["planner"], agent_state.graph, feats, pose, text, cfg,
