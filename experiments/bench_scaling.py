@@ -3,11 +3,12 @@
 [--mode per_device,global] [--iters N] [--set key=value ...] [--json PATH]`.
 
 For every device count n (the first n of `jax.devices()`, counts above what is there are skipped):
-- per_device: the config's batch on each device (global batch = n x batch) -> samples/s, agent planning
+- per_device: the config's batches on each device (global batches = n x batch) -> samples/s, agent planning
   steps/s and the scaling efficiency, throughput(n) / (n x throughput(1));
-- global: the config's batch split over the n devices (it must divide) -> the speedup over one device, and the
-  check that one update on n devices equals the one-device update from the same state on the same global batch
-  (largest absolute parameter difference; float reductions are reordered, so it is small, not zero).
+- global: the config's batches split over the n devices (points where a batch does not divide are listed as
+  skipped) -> the speedup over one device, and the check that one update on n devices equals the one-device
+  update from the same state on the same global batch (largest absolute parameter difference; float reductions
+  are reordered, so it is small, not zero).
 Compile time is reported apart from run time. NVLink multicast stays off (experiments.parallel sets
 NCCL_NVLS_ENABLE=0 unless it is set). On CPU, `XLA_FLAGS=--xla_force_host_platform_device_count=2` gives two
 devices to try it.
@@ -23,40 +24,30 @@ import time
 import jax
 import numpy as np
 
-from .bench_train import _NO_POISON, _timed
+from .bench_train import _NO_POISON, _setup, _timed
 
 __all__ = ["measure", "format_scaling", "main"]
 
 _BATCH_FIELD = {"pretrain": "pretrain_batch", "finetune": "finetune_batch"}
 
 
-def _with_batch(cfg, phase: str, batch: int):
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **{_BATCH_FIELD[phase]: batch}))
+def _scaled_batches(cfg, n: int):
+    """Both phases' batches times n (make_train shards both, so the per-device batch stays the config's)."""
+    t = cfg.train
+    return dataclasses.replace(cfg, train=dataclasses.replace(t, pretrain_batch=t.pretrain_batch * n,
+                                                              finetune_batch=t.finetune_batch * n))
 
 
 def measure(cfg, phase: str, n: int, iters: int) -> tuple[dict, dict]:
     """One (phase, n devices) point at the config's batch (as the global batch). -> (figures, params after one
     update from the config's initial state, as host arrays)."""
-    from . import parallel
-    from .make_train import jit_steps, make_train
-    from .train_data import load_train_data
-
-    devices = jax.devices()[:n]
-    mesh = parallel.make_mesh(devices) if n > 1 else None
     batch = getattr(cfg.train, _BATCH_FIELD[phase])
-    if mesh is not None:
-        parallel.check_batch_divisible(batch, mesh, f"train.{_BATCH_FIELD[phase]}")
-    put = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (lambda t: jax.device_put(t, devices[0]))
-    data = put(load_train_data(cfg))
-    fns = make_train(cfg, mesh=mesh)
-    state = fns.init(jax.random.key(cfg.seed))
-    pre, fin = jit_steps(fns, mesh, donate=False)
+    fns, (pre, fin), data, state = _setup(cfg, n)         # make_train checks that the batch divides over n
     if phase == "pretrain":
         jitted, args = pre, (np.int32(2), np.int32(0), _NO_POISON)
     else:
-        state = fns.finetune_init(state["params"], state["key"])
         jitted, args = fin, (np.int32(0), _NO_POISON)
-    state = put(state)
+        state = fns.finetune_init(state["params"], state["key"])
     t0 = time.perf_counter()
     compiled = jitted.lower(state, data, *args).compile()
     compile_s = time.perf_counter() - t0
@@ -64,7 +55,7 @@ def measure(cfg, phase: str, n: int, iters: int) -> tuple[dict, dict]:
     params = jax.device_get(one["params"])
     out, _ = _timed(compiled, state, data, args, iters)
     return {"phase": phase, "devices": n, "global_batch": batch, "compile_s": compile_s, **out,
-            "samples_per_s": batch * out["it_per_s"], "device": str(devices[0])}, params
+            "samples_per_s": batch * out["it_per_s"], "device": str(jax.devices()[0])}, params
 
 
 def _max_diff(a, b) -> float:
@@ -73,15 +64,24 @@ def _max_diff(a, b) -> float:
 
 
 def run(cfg, counts, phases, modes, iters: int, on_result=None) -> list[dict]:
-    results = []
+    results, measured = [], {}
     for phase in phases:
-        batch = getattr(cfg.train, _BATCH_FIELD[phase])
         for mode in modes:
             base, base_params = None, None
             for n in counts:
-                c = _with_batch(cfg, phase, batch * n) if mode == "per_device" else cfg
-                r, params = measure(c, phase, n, iters)
-                r["mode"] = mode
+                c = _scaled_batches(cfg, n) if mode == "per_device" else cfg
+                global_batch = getattr(c.train, _BATCH_FIELD[phase])
+                bad = {f: getattr(c.train, f) for f in _BATCH_FIELD.values() if getattr(c.train, f) % n}
+                if bad:         # make_train shards both phases' batches: each must divide over the devices
+                    results.append({"phase": phase, "mode": mode, "devices": n, "global_batch": global_batch,
+                                    "skipped": f"train batch sizes {bad} are not multiples of {n} devices"})
+                    print(f"skipping {phase} {mode} on {n} devices: {results[-1]['skipped']}", flush=True)
+                    continue
+                point = (phase, n, c.train.pretrain_batch, c.train.finetune_batch)
+                if point not in measured:       # the 1-device point is the same in both modes
+                    measured[point] = measure(c, phase, n, iters)
+                r, params = measured[point]
+                r = {**r, "mode": mode}
                 if n == 1:
                     base, base_params = r, params
                 if base is not None:
@@ -102,6 +102,10 @@ def format_scaling(results: list[dict]) -> str:
     rows = [head, "-" * len(head)]
     f = lambda r, k, spec: format(r[k], spec) if k in r else "-"
     for r in results:
+        if "skipped" in r:
+            rows.append(f"{r['phase']:<9} {r['mode']:<10} {r['devices']:>3} {r['global_batch']:>5}  skipped: "
+                        f"{r['skipped']}")
+            continue
         rows.append(f"{r['phase']:<9} {r['mode']:<10} {r['devices']:>3} {r['global_batch']:>5} {r['compile_s']:>9.1f} "
                     f"{r['it_per_s']:>8.3f} {r['samples_per_s']:>9.2f} {r['agent_steps_per_s']:>10.2f} "
                     f"{f(r, 'ratio_vs_1', '8.2f'):>8} {f(r, 'efficiency', '6.2f'):>6} "

@@ -22,17 +22,19 @@ import numpy as np
 __all__ = ["bench_pretrain", "bench_finetune", "format_table", "main"]
 
 
-def _setup(cfg):
+def _setup(cfg, n_devices: int | None = None):
+    """(TrainFns, (pretrain, finetune) jitted steps, data, initial state) on the first n_devices local devices
+    (None: all), the batch sharded over them when there are several."""
     from . import parallel
     from .make_train import jit_steps, make_train
     from .train_data import load_train_data
 
-    mesh = parallel.make_mesh() if len(jax.devices()) > 1 else None
-    data = load_train_data(cfg)
-    data = parallel.replicate(data, mesh) if mesh is not None else jax.device_put(data)
+    devices = jax.devices()[:n_devices]
+    mesh = parallel.make_mesh(devices) if len(devices) > 1 else None
+    put = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (lambda t: jax.device_put(t, devices[0]))
+    data = put(load_train_data(cfg))
     fns = make_train(cfg, mesh=mesh)
-    state = fns.init(jax.random.key(cfg.seed))
-    state = parallel.replicate(state, mesh) if mesh is not None else jax.device_put(state)
+    state = put(fns.init(jax.random.key(cfg.seed)))
     return fns, jit_steps(fns, mesh, donate=False), data, state
 
 
