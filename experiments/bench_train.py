@@ -1,12 +1,20 @@
 """Throughput of the compiled training steps: `python -m experiments.bench_train --config NAME [--iters N]
-[--phase pretrain,finetune] [--baseline] [--set key=value ...] [--json PATH]`.
+[--phase pretrain,finetune] [--baseline] [--set key=value ...] [--json PATH] [--compile-only]
+[--xla-variants 'SPEC;SPEC']`.
 
-For each phase: compile time (tracing and XLA compilation), then `iters` timed iterations (after one warm-up
+For each phase: compile time split into tracing, lowering to StableHLO (with the module's size in lines) and XLA
+compilation, then `iters` timed iterations (after one warm-up
 call) -> iterations/s, agent planning steps/s (episodes still running at a step's start, summed over the batch)
 and, for fine-tuning, low-level environment actions/s. The steps are exactly the trainer's (`make_train` +
 `jit_steps`), on every local device, from freshly initialised parameters (fine-tuning agent steps per iteration
 depend on when the policy stops, so they differ from a trained run's). `bench_pretrain` / `bench_finetune`
 return the figures as dicts (`experiments.bench` style); the table goes to stdout, the JSON to --json.
+
+--xla-variants compiles every phase once per variant, each a comma-separated list of XLA debug options passed to
+`Lowered.compile(compiler_options=...)` (e.g. 'default;xla_gpu_autotune_level=0'; 'default' or '' = none), so
+the options' effect on compile time is measured in one process on the same program; only the first variant's
+executable is timed. --compile-only skips the timed iterations. Data loading and parameter initialisation are
+timed too (`setup` in the JSON), since on a lent machine they come out of the same time limit.
 """
 from __future__ import annotations
 
@@ -32,10 +40,56 @@ def _setup(cfg, n_devices: int | None = None):
     devices = jax.devices()[:n_devices]
     mesh = parallel.make_mesh(devices) if len(devices) > 1 else None
     put = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (lambda t: jax.device_put(t, devices[0]))
-    data = put(load_train_data(cfg))
+    t0 = time.perf_counter()
+    data = jax.block_until_ready(put(load_train_data(cfg)))
+    t1 = time.perf_counter()
     fns = make_train(cfg, mesh=mesh)
-    state = put(fns.init(jax.random.key(cfg.seed)))
+    state = jax.block_until_ready(parallel.init_on_host(lambda: fns.init(jax.random.key(cfg.seed)), mesh))
+    SETUP_TIMES.update(load_data_s=t1 - t0, init_s=time.perf_counter() - t1)
+    print(f"setup: data {SETUP_TIMES['load_data_s']:.1f} s, init {SETUP_TIMES['init_s']:.1f} s", flush=True)
     return fns, jit_steps(fns, mesh, donate=False), data, state
+
+
+SETUP_TIMES: dict = {}
+
+
+def parse_variants(spec: str) -> list[dict]:
+    """'default;a=0,b=true' -> [{}, {'a': 0, 'b': True}]: XLA debug options per variant (ints, bools, strings)."""
+    def value(v: str):
+        if v.lower() in ("true", "false"):
+            return v.lower() == "true"
+        try:
+            return int(v)
+        except ValueError:
+            return v
+    out = []
+    for part in spec.split(";"):
+        part = part.strip()
+        opts = {}
+        if part and part != "default":
+            for kv in part.split(","):
+                if "=" not in kv:
+                    raise ValueError(f"--xla-variants: expected KEY=VALUE in {part!r}, got {kv!r}")
+                k, v = kv.split("=", 1)
+                opts[k.strip()] = value(v.strip())
+        out.append(opts)
+    return out
+
+
+def compile_timed(jitted, args, options: dict | None = None) -> tuple[object, dict]:
+    """Trace, lower and compile `jitted` at `args`, timing each -> (compiled, {'trace_s', 'lower_s', 'hlo_lines',
+    'compile_s' (tracing + lowering + XLA compilation, the time a first call waits), 'xla_compile_s'})."""
+    t0 = time.perf_counter()
+    traced = jitted.trace(*args)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    lines = lowered.as_text().count("\n")
+    t3 = time.perf_counter()
+    compiled = lowered.compile(compiler_options=options or None)
+    t4 = time.perf_counter()
+    return compiled, {"trace_s": t1 - t0, "lower_s": t2 - t1, "hlo_lines": lines, "xla_compile_s": t4 - t3,
+                      "compile_s": (t2 - t0) + (t4 - t3), "xla_options": dict(options or {})}
 
 
 def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
@@ -53,31 +107,38 @@ def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
             "low_level_steps_per_s": low / dt, "last_total": float(m["total"])}, state
 
 
-def _bench(phase: str, jitted, state, data, args, iters: int, info: dict) -> dict:
-    t0 = time.perf_counter()
-    compiled = jitted.lower(state, data, *args).compile()
-    compile_s = time.perf_counter() - t0
-    out, _ = _timed(compiled, state, data, args, iters)
-    return {"phase": phase, **info, "compile_s": compile_s, **out, "device": str(jax.devices()[0]),
-            "devices": len(jax.devices())}
+def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, variants=({},)) -> dict:
+    """Compile once per variant of XLA options (the first is the one timed; iters=0: compile only)."""
+    compiles = []
+    compiled = None
+    for k, opts in enumerate(variants):
+        c, times = compile_timed(jitted, (state, data, *args), opts)
+        print(f"{phase}: compiled with {opts or 'default options'}: {json.dumps(times)}", flush=True)
+        compiles.append(times)
+        compiled = c if k == 0 else compiled
+    out = _timed(compiled, state, data, args, iters)[0] if iters > 0 else {
+        "iterations": 0, "seconds": 0.0, "it_per_s": float("nan"), "agent_steps_per_s": float("nan"),
+        "low_level_steps_per_s": float("nan"), "last_total": float("nan")}
+    return {"phase": phase, **info, **compiles[0], "compiles": compiles, **out, "setup": dict(SETUP_TIMES),
+            "device": str(jax.devices()[0]), "devices": len(jax.devices())}
 
 
 _NO_POISON = np.array([-1, -1], np.int32)
 
 
-def bench_pretrain(cfg, iters: int = 5, setup=None) -> dict:
+def bench_pretrain(cfg, iters: int = 5, setup=None, variants=({},)) -> dict:
     """Pretraining step throughput (stage 2: every module and the sampled task)."""
     fns, (pre, _), data, state = setup or _setup(cfg)
     return _bench("pretrain", pre, state, data, (np.int32(2), np.int32(0), _NO_POISON), iters,
-                  {"batch": cfg.train.pretrain_batch, "steps_per_episode": cfg.train.pretrain_max_steps})
+                  {"batch": cfg.train.pretrain_batch, "steps_per_episode": cfg.train.pretrain_max_steps}, variants)
 
 
-def bench_finetune(cfg, iters: int = 5, setup=None) -> dict:
+def bench_finetune(cfg, iters: int = 5, setup=None, variants=({},)) -> dict:
     """Fine-tuning step throughput (teacher + student rollouts of up to train.finetune_max_steps steps)."""
     fns, (_, fin), data, state = setup or _setup(cfg)
     state = fns.finetune_init(state["params"], state["key"])
     return _bench("finetune", fin, state, data, (np.int32(0), _NO_POISON), iters,
-                  {"batch": cfg.train.finetune_batch, "max_steps": cfg.train.finetune_max_steps})
+                  {"batch": cfg.train.finetune_batch, "max_steps": cfg.train.finetune_max_steps}, variants)
 
 
 def format_table(results: list[dict]) -> str:
@@ -105,7 +166,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--baseline", action="store_true",
                     help="also measure each phase at batch 1 (the ratio column; compiles each phase twice)")
+    ap.add_argument("--compile-only", action="store_true", help="compile (and time compiling) only")
+    ap.add_argument("--xla-variants", default="default",
+                    help="';'-separated variants of comma-separated XLA debug options KEY=VALUE to compile each "
+                         "phase with ('default' = none); the first variant's executable is timed")
     args = ap.parse_args(argv)
+    try:
+        variants = parse_variants(args.xla_variants)
+    except ValueError as e:
+        ap.error(str(e))
     phases = ["pretrain", "finetune"] if args.phase == "both" else args.phase.split(",")
     if not phases or any(p not in ("pretrain", "finetune") for p in phases):
         ap.error(f"--phase: expected a comma-separated list of pretrain, finetune (or both), got {args.phase!r}")
@@ -119,7 +188,8 @@ def main(argv=None) -> int:
     for c in runs:
         setup = _setup(c)
         for phase in phases:
-            results.append({"pretrain": bench_pretrain, "finetune": bench_finetune}[phase](c, args.iters, setup))
+            fn = {"pretrain": bench_pretrain, "finetune": bench_finetune}[phase]
+            results.append(fn(c, 0 if args.compile_only else args.iters, setup, variants))
             print(json.dumps(results[-1]), flush=True)
             if args.json:       # after every phase: a run stopped at a time limit keeps what it measured
                 with open(args.json, "w") as f:

@@ -356,6 +356,20 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     return metrics, records
 
 
+def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, record: bool = False) -> float:
+    """Compile the rollout program that `evaluate(cfg, params, split)` will use (same sizes and spec, so the same
+    jit cache entry) by running one batch of the random baseline on zero parameters; returns the seconds taken.
+    The trainer calls it in a worker thread while training runs, so the evaluation at the end does not wait for
+    its compile."""
+    t0 = time.perf_counter()
+    tokenize = make_tokenizer(cfg)
+    prep = prepare(cfg, split, root, record=record, tokenize=tokenize)
+    episodes = _family_episodes(cfg, prep, R.canonical_family(family))[:cfg.eval.batch_size]
+    if episodes:
+        R.run_batches(cfg, baseline_params(cfg), episodes, "random", prep.spec, prep.sizes, tokenize, prep.tables)
+    return time.perf_counter() - t0
+
+
 def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "reverie"), policies=("model",), *,
              root=None, max_episodes: int | None = None, record: bool = False, key=None, progress: bool = False,
              name_of: Callable[[str], str] | None = None, sizes: R.Sizes | None = None) -> tuple[dict, dict]:

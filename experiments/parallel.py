@@ -21,7 +21,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-__all__ = ["DATA_AXIS", "maybe_initialize_distributed", "make_mesh", "replicated", "batch_sharding",
+__all__ = ["DATA_AXIS", "maybe_initialize_distributed", "make_mesh", "replicated", "batch_sharding", "init_on_host",
            "shard_batch", "check_batch_divisible", "replicate"]
 
 DATA_AXIS = "data"
@@ -89,6 +89,19 @@ def shard_batch(tree, mesh: Mesh | None):
     spec = batch_sharding(mesh)
     return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, spec) if getattr(x, "ndim", 0)
                                   else x, tree)
+
+
+def init_on_host(init_fn, mesh: Mesh | None = None):
+    """init_fn() run on the host CPU, its result put on the default device (replicated over `mesh` when given).
+
+    Parameter initialisation is one jitted program of many random draws, run once per run; on a GPU its XLA
+    compile dominated (81 s on an H100 for `paper`) while the CPU backend compiles it in a fraction of that and
+    draws 54M numbers in well under a second. Threefry is integer arithmetic, so the keys and bits are the ones
+    the GPU would draw."""
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        out = init_fn()
+    return jax.device_put(out, replicated(mesh) if mesh is not None else jax.devices()[0])
 
 
 def replicate(tree, mesh: Mesh | None):

@@ -35,6 +35,7 @@ import os
 import platform
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -84,6 +85,27 @@ def finetune_key(pretrain_key):
     """The fine-tuning state's PRNG key, a pure function of the pretraining state's (so a run resumed at the
     phase boundary draws the same fine-tuning batches)."""
     return jax.random.fold_in(pretrain_key, 0xF1)
+
+
+def _spec(shapes, like):
+    """ShapeDtypeStructs of `shapes` (a jax.eval_shape result) placed as the matching leaves of `like`."""
+    return jax.tree_util.tree_map(lambda s, x: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=x.sharding),
+                                  shapes, like)
+
+
+def _compile_timed(jitted, *args):
+    """(jitted lowered and compiled at args, seconds it took)."""
+    t0 = time.perf_counter()
+    return jitted.lower(*args).compile(), time.perf_counter() - t0
+
+
+def _warm_up_eval(cfg) -> float | None:
+    """Compile the end-of-run evaluation's program (experiments.evaluate.warm_up); None when it is not in."""
+    try:
+        from .evaluate import warm_up
+    except ImportError:
+        return None
+    return warm_up(cfg, cfg.eval.split, cfg.train.family)
 
 
 def _floats(metrics: dict) -> dict:
@@ -186,7 +208,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
         log(f"resuming from {latest} (iteration {step}, {phase})")
     else:
         t0 = time.perf_counter()
-        state = fns.init(jax.random.key(cfg.seed))
+        state = parallel.init_on_host(lambda: fns.init(jax.random.key(cfg.seed)), mesh)
         step, phase = 0, "pretrain"
         if main_proc:
             _save(ckdir, 0, state, cfg, phase, tcfg.keep_checkpoints)
@@ -201,7 +223,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                                        "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
                                        "host": platform.node(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
                                        "resumed_from": latest})
-    state = parallel.replicate(state, mesh) if mesh is not None else jax.device_put(state)
+    state = parallel.replicate(state, mesh) if mesh is not None else jax.device_put(state, jax.devices()[0])
 
     jsonl = JsonlLog(out / "train.jsonl", truncate_after=step if latest is not None else None)
     bar = Progress(P + F, start=step, desc=phase, show=_SHOW[phase], disable=not progress)
@@ -259,6 +281,18 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                 "agent_steps_per_s": agent_steps / t_run if t_run else 0.0,
                 "low_level_steps_per_s": low_steps / t_run if t_run else 0.0, "stopped_early": stopped_early}
 
+    place = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (
+        lambda t: jax.device_put(t, jax.devices()[0]))
+    # The fine-tuning step compiles in a worker thread while the pretraining step compiles and runs: XLA compiles
+    # outside the GIL, so on a multi-core host the second compile costs no wall time (on the lent GPUs the two
+    # compiles are most of a run's time). Its input is spelled as shapes, since its state does not exist yet.
+    pool = ThreadPoolExecutor(max_workers=1)
+    fin_future = None
+    if step < P + F and F > 0:
+        fin_spec = _spec(jax.eval_shape(lambda s: fns.finetune_init(s["params"], finetune_key(s["key"])), state),
+                         state)
+        fin_future = pool.submit(_compile_timed, fin_jit, fin_spec, data, np.int32(P), poison_array(tcfg, "finetune"))
+    eval_future = pool.submit(_warm_up_eval, cfg) if evaluate and main_proc else None
     try:
         if phase == "pretrain" and step < P:
             t0 = time.perf_counter()
@@ -273,19 +307,20 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             step = P
             if main_proc:
                 _save(out / "pretrained", P, state, cfg, "pretrain", 1)
-            state = fns.finetune_init(state["params"], finetune_key(state["key"]))
+            state = place(fns.finetune_init(state["params"], finetune_key(state["key"])))
             phase = "finetune"
         if phase == "finetune" and step < P + F:
             t0 = time.perf_counter()
             bar.set_phase("finetune", _SHOW["finetune"])
             bar.write("compiling the fine-tuning step (teacher + student rollouts in the MJX environment) ...")
-            fin_c = fin_jit.lower(state, data, np.int32(P), poison_array(tcfg, "finetune")).compile()
-            timings["finetune_compile_s"] = time.perf_counter() - t0
-            bar.write(f"compiled in {timings['finetune_compile_s']:.0f} s")
+            fin_c, timings["finetune_compile_s"] = fin_future.result()
+            timings["finetune_compile_wait_s"] = time.perf_counter() - t0
+            bar.write(f"compiled in {timings['finetune_compile_s']:.0f} s (waited {timings['finetune_compile_wait_s']:.0f} s)")
             bar.restart_clock()
             timings["finetune"] = run_phase("finetune", step, P + F, fin_c, lambda it: (), tcfg.finetune_seconds)
             step = P + F
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
         jsonl.close()
     final_path = latest_checkpoint(ckdir)
@@ -308,8 +343,13 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                 f"steps/s (compile {timings.get(ph + '_compile_s', 0):.0f} s); last losses: "
                 f"{format_losses(shown, _SHOW[ph])}")
     if evaluate and main_proc:
+        if eval_future is not None and not eval_future.cancelled():
+            timings["eval_warm_up_s"] = eval_future.result()     # compiled during training
+        t0 = time.perf_counter()
         params = jax.device_get(state["params"])
         _evaluate(cfg, params, out, log)
+        timings["eval_s"] = time.perf_counter() - t0
+        _write_json(out / "summary.json", {**summary, "timings": timings})
     log(f"run directory {out} ({time.perf_counter() - t_start:.0f} s in all)")
     return final_path
 

@@ -263,6 +263,16 @@ def test_tables_layout():
     assert TB.format_tables({}) == "(no results)"
 
 
+def test_warm_up_compiles_the_program_evaluate_uses(runs, root, prep):
+    """The trainer's eval warm-up (run while training) must hit the very jit cache entry of the evaluation:
+    after every policy and family ran above, one more warm-up adds no compiled program."""
+    fn = R.rollout_fn(CFG, prep.spec)
+    before = fn._cache_size()
+    assert before == 1
+    assert EV.warm_up(CFG, SPLIT, "r2r", root=root, record=True) > 0
+    assert fn._cache_size() == before
+
+
 def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
     """The CLI wiring (arguments, tables.md, results.json, one prediction file per row and family), with the
     evaluation itself replaced by the results computed above."""
