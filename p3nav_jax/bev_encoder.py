@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from .attention import ffn, ffn_init, mha, mha_init
 from .config import ModelConfig
 from .deform_attn import grid_reference_points, msda, msda_init
-from .layers import Params, dropout, layer_norm, layer_norm_init
+from .layers import Params, dropout, layer_norm, layer_norm_init, scan_layers
 
 
 # -------------------------------------------------------------------------------------- shared pieces
@@ -67,14 +67,15 @@ def query_decoder_layers(layers: Params, x: jax.Array, pos: jax.Array, ref: jax.
     (B, S*S, C) the grid attended to, key_mask (B, Q) queries that may be attended to -> (B, Q, C)."""
     keys = split_key(key, 4 * max(n_layers, 1))
     drop = dict(dropout=cfg.dropout, deterministic=not train)
-    for i in range(n_layers):
-        lp, k = layers[f"l{i}"], keys[4 * i:4 * i + 4]
+
+    def layer(p, x):
+        lp, k = p
         q = x + pos
         x = residual_norm(lp["ln1"], x, mha(lp["self_attn"], q, q, cfg.n_heads, key_mask, key=k[0], **drop), k[1],
                           cfg, train)
         x = residual_norm(lp["ln2"], x, grid_msda(lp["cross_attn"], x + pos, ref, value, cfg), k[2], cfg, train)
-        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
-    return x
+        return residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
+    return scan_layers(layer, [(layers[f"l{i}"], keys[4 * i:4 * i + 4]) for i in range(n_layers)], x)
 
 
 def deform_self_layer_init(key, cfg: ModelConfig) -> Params:
@@ -121,6 +122,5 @@ def bev_encoder(params: Params, bev: jax.Array, cfg: ModelConfig, *, key=None, t
     check_bev(bev, cfg)
     x = layer_norm(params["ln_in"], bev)
     keys = split_key(key, max(cfg.bev_layers, 1))
-    for i in range(cfg.bev_layers):
-        x = deform_self_layer(params["layers"][f"l{i}"], x, params["pos"], cfg, key=keys[i], train=train)
-    return x
+    layer = lambda p, x: deform_self_layer(p[0], x, params["pos"], cfg, key=p[1], train=train)
+    return scan_layers(layer, [(params["layers"][f"l{i}"], keys[i]) for i in range(cfg.bev_layers)], x)

@@ -132,3 +132,22 @@ def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str
     w = params["w"][::-1, ::-1]
     y = jax.lax.conv_transpose(x, w, (stride, stride), padding, dimension_numbers=_DIMS)
     return y + params["b"]
+
+
+# ------------------------------------------------------------------------------------------ layer stacks
+def scan_layers(layer_fn: Callable, per_layer: Sequence, x):
+    """x -> layer_fn(per_layer[n - 1], ... layer_fn(per_layer[0], x)) as ONE `lax.scan` over the stacked
+    per-layer inputs (a layer's parameters, its dropout keys or noise; the same tree structure and shapes for
+    every layer), so the compiled program holds one layer body instead of n.
+
+    Why: XLA's compile time grows with the program, and the lent GPUs compile several times slower than a CPU
+    (the `paper` pretraining program did not compile within a machine lease when its 26 transformer layers were
+    unrolled). The parameter trees stay {'l0', 'l1', ...} (checkpoints, MiniLM weight loading); the stacking is
+    one concatenation per leaf inside the program and its gradient one slice. A single layer is applied
+    directly (no scan), so one-layer stacks compile exactly as before."""
+    if len(per_layer) == 0:
+        return x
+    if len(per_layer) == 1:
+        return layer_fn(per_layer[0], x)
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *per_layer)
+    return jax.lax.scan(lambda h, p: (layer_fn(p, h), None), x, stacked)[0]

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from .attention import ffn, ffn_init
 from .bev_encoder import check_bev, grid_msda, grid_msda_init, grid_refs, residual_norm, split_key
 from .config import ModelConfig
-from .layers import Params, conv2d, conv2d_init, dense, dense_init, layer_norm_init
+from .layers import Params, conv2d, conv2d_init, dense, dense_init, layer_norm_init, scan_layers
 
 
 def down_size(cfg: ModelConfig) -> int:
@@ -61,11 +61,13 @@ def map_decoder(params: Params, bev: jax.Array, cfg: ModelConfig, *, key=None,
     pos = params["pos"]
     x = jnp.broadcast_to(params["query"], bev.shape)
     keys = split_key(key, 3 * max(cfg.map_layers, 1))
-    for i in range(cfg.map_layers):
-        lp, k = params["layers"][f"l{i}"], keys[3 * i:3 * i + 3]
+
+    def layer(p, x):
+        lp, k = p
         x = residual_norm(lp["ln1"], x, grid_msda(lp["self_attn"], x + pos, refs, x, cfg), k[0], cfg, train)
         x = residual_norm(lp["ln2"], x, grid_msda(lp["cross_attn"], x + pos, refs, bev, cfg), k[1], cfg, train)
-        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[2], cfg, train)
+        return residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[2], cfg, train)
+    x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[3 * i:3 * i + 3]) for i in range(cfg.map_layers)], x)
     y = x.reshape(b, s, s, c)
     for i in range(cfg.map_down_convs):
         y = jax.nn.relu(conv2d(params["down"][f"c{i}"], y, stride=2))

@@ -22,7 +22,8 @@ import jax.numpy as jnp
 from .bev_encoder import split_key
 from .config import ModelConfig
 from .graph_memory import STOP, GraphMemory
-from .layers import Params, dense, dense_init, embedding, embedding_init, layer_norm, layer_norm_init, mlp, mlp_init
+from .layers import (Params, dense, dense_init, embedding, embedding_init, layer_norm, layer_norm_init, mlp, mlp_init,
+                     scan_layers)
 from .planner_pfe import graph_layer, graph_layer_init
 
 NODE_STOP, NODE_VISITED, NODE_GHOST = 0, 1, 2
@@ -89,6 +90,6 @@ def gmc(params: Params, graph: GraphMemory, pose: jax.Array, text: jax.Array, te
     bias = distance_bias(params, graph, cfg)
     keys = split_key(key, 5 * max(cfg.gmc_layers, 1))
     tmask = text_mask.astype(bool)
-    for i in range(cfg.gmc_layers):
-        x = graph_layer(params["layers"][f"l{i}"], x, graph.valid, bias, text, tmask, cfg, keys[5 * i:5 * i + 5], train)
+    layer = lambda p, x: graph_layer(p[0], x, graph.valid, bias, text, tmask, cfg, p[1], train)
+    x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[5 * i:5 * i + 5]) for i in range(cfg.gmc_layers)], x)
     return mlp(params["head"], x)[..., 0]

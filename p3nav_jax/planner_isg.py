@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from .attention import ffn, ffn_init, mha, mha_init
 from .bev_encoder import grid_msda, grid_msda_init, grid_refs, residual_norm, split_key
 from .config import ModelConfig
-from .layers import Params, dense, dense_init, layer_norm, layer_norm_init, mlp, mlp_init
+from .layers import Params, dense, dense_init, layer_norm, layer_norm_init, mlp, mlp_init, scan_layers
 from .lss import xy_to_cell
 
 
@@ -64,20 +64,25 @@ def isg(params: Params, bev: jax.Array, obj: jax.Array, mapf: jax.Array, wp: jax
     n_l, n_t = cfg.isg_layers, cfg.isg_text_layers
     keys = split_key(key, 3 * max(n_l, 1) + 3 * max(n_t, 1))
     drop = dict(dropout=cfg.dropout, deterministic=not train)
-    for i in range(n_l):
-        lp, k = params["layers"][f"l{i}"], keys[3 * i:3 * i + 3]
+
+    def multi_layer(p, x):
+        lp, k = p
         x = residual_norm(lp["ln1"], x, grid_msda(lp["self_attn"], x + pos, refs, x, cfg), k[0], cfg, train)
         q = x + pos
         ctx_o = mha(lp["cross_o"], q, obj, cfg.n_heads, key=k[1], **drop)
         ctx_m = grid_msda(lp["cross_m"], q, refs, mapf, cfg)
         ctx_w = grid_msda(lp["cross_w"], q, refs, wp, cfg)
         x = layer_norm(lp["ln2"], dense(lp["fuse"], jnp.concatenate([x, ctx_o, ctx_m, ctx_w], -1)))
-        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[2], cfg, train)
+        return residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[2], cfg, train)
+    x = scan_layers(multi_layer, [(params["layers"][f"l{i}"], keys[3 * i:3 * i + 3]) for i in range(n_l)], x)
     tmask = text_mask.astype(bool)
-    for i in range(n_t):
-        lp, k = params["text_layers"][f"l{i}"], keys[3 * n_l + 3 * i:3 * n_l + 3 * i + 3]
+
+    def text_layer(p, x):
+        lp, k = p
         h = mha(lp["cross_t"], x + pos, text, cfg.n_heads, tmask, key=k[0], **drop)
         x = residual_norm(lp["ln1"], x, h, k[1], cfg, train)
-        x = residual_norm(lp["ln2"], x, ffn(lp["ffn"], x, jax.nn.relu), k[2], cfg, train)
+        return residual_norm(lp["ln2"], x, ffn(lp["ffn"], x, jax.nn.relu), k[2], cfg, train)
+    x = scan_layers(text_layer, [(params["text_layers"][f"l{i}"], keys[3 * n_l + 3 * i:3 * n_l + 3 * i + 3])
+                                 for i in range(n_t)], x)
     cells = mlp(params["head"], x)[..., 0]
     return cells, read_cells(cells, cand_pos, cfg)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from .attention import ffn, ffn_init, mha, mha_init
 from .bev_encoder import residual_norm, split_key
 from .config import ModelConfig
-from .layers import Params, dense, dense_init, layer_norm_init, mlp, mlp_init
+from .layers import Params, dense, dense_init, layer_norm_init, mlp, mlp_init, scan_layers
 
 
 def local_range(cfg: ModelConfig) -> float:
@@ -82,6 +82,6 @@ def pfe(params: Params, mapf: jax.Array, scene: jax.Array, text: jax.Array, text
     bias = dense(params["dist_bias"], (d / rng)[..., None])[..., 0][:, None]          # (B, 1, P + 1, P + 1)
     keys = split_key(key, 5 * max(cfg.pfe_layers, 1))
     tmask = text_mask.astype(bool)
-    for i in range(cfg.pfe_layers):
-        x = graph_layer(params["layers"][f"l{i}"], x, node_mask, bias, text, tmask, cfg, keys[5 * i:5 * i + 5], train)
+    layer = lambda p, x: graph_layer(p[0], x, node_mask, bias, text, tmask, cfg, p[1], train)
+    x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[5 * i:5 * i + 5]) for i in range(cfg.pfe_layers)], x)
     return mlp(params["head"], x)[..., 0]

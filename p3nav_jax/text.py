@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .layers import dense, embedding, layer_norm, layer_norm_init
+from .layers import dense, embedding, layer_norm, layer_norm_init, scan_layers
 
 Params = dict
 
@@ -209,9 +209,9 @@ def encode(params: Params, ids, mask, *, key=None, dropout_rate: float = 0.0) ->
     x = embedding(emb["word"], ids) + emb["position"]["table"][:l] + emb["token_type"]["table"][0]
     x = _drop(layer_norm(emb["ln"], x, BERT_LN_EPS), noise[0], dropout_rate)
     key_bias = jnp.where(mask > 0, 0.0, _MASK_BIAS).astype(x.dtype)[:, None, None, :]
-    for i in range(n_layers):
-        x = _layer(params["layers"][f"l{i}"], x, key_bias, noise[1 + 3 * i: 4 + 3 * i], dropout_rate)
-    return x
+    layer = lambda p, x: _layer(p[0], x, key_bias, p[1], dropout_rate)
+    return scan_layers(layer, [(params["layers"][f"l{i}"], tuple(noise[1 + 3 * i: 4 + 3 * i]))
+                               for i in range(n_layers)], x)
 
 
 def mean_pool(hidden, mask) -> jax.Array:

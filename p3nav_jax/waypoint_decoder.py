@@ -28,7 +28,7 @@ from .attention import ffn, ffn_init, mha, mha_init
 from .bev_encoder import check_bev, grid_msda, grid_msda_init, grid_refs, residual_norm, split_key
 from .config import ModelConfig
 from .layers import (Params, conv_transpose2d, conv_transpose2d_init, dense, dense_init, layer_norm, layer_norm_init,
-                     mlp, mlp_init)
+                     mlp, mlp_init, scan_layers)
 from .lss import cell_centres_xy, focal_length, view_yaws, xy_to_cell
 
 HEATMAP_PEAK = 10.0       # BridgeGap scales the normalised target by 10
@@ -85,15 +85,18 @@ def waypoint_decoder(params: Params, bev: jax.Array, obj: jax.Array, mapf: jax.A
     x = jnp.broadcast_to(params["query"], bev.shape)
     keys = split_key(key, 4 * max(cfg.waypoint_layers, 1))
     drop = dict(dropout=cfg.dropout, deterministic=not train)
-    for i in range(cfg.waypoint_layers):
-        lp, k = params["layers"][f"l{i}"], keys[4 * i:4 * i + 4]
+
+    def layer(p, x):
+        lp, k = p
         x = residual_norm(lp["ln1"], x, grid_msda(lp["self_attn"], x + pos, refs, x, cfg), k[0], cfg, train)
         q = x + pos
         ctx_b = grid_msda(lp["cross_b"], q, refs, bev, cfg)
         ctx_o = mha(lp["cross_o"], q, obj, cfg.n_heads, key=k[1], **drop)
         ctx_m = grid_msda(lp["cross_m"], q, refs, mapf, cfg)
         x = layer_norm(lp["ln2"], dense(lp["fuse"], jnp.concatenate([x, ctx_b, ctx_o, ctx_m], -1)))
-        x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
+        return residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
+    x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[4 * i:4 * i + 4]) for i in range(cfg.waypoint_layers)],
+                    x)
     y = x.reshape(b, s, s, c)
     for i in range(upsample_layers(cfg)):
         y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], conv_transpose2d(params["up"][f"t{i}"], y, stride=2)))

@@ -279,3 +279,44 @@ def test_conv_init_shapes_and_fan():
     assert abs(float(jnp.std(w)) - 1 / np.sqrt(5 * 4 * 10)) < 0.003
     q = jax.eval_shape(lambda: L.conv_transpose2d_init(_K, 4, 4, 8, 2))
     assert q["w"].shape == (4, 4, 8, 2) and q["b"].shape == (2,)
+
+
+# ------------------------------------------------------------------------------------------ layer stacks
+@given(n=st.integers(0, 4), with_keys=st.booleans(), seed=SEEDS)
+@small
+def test_scan_layers_equals_the_python_loop(n, with_keys, seed):
+    """One lax.scan over the stacked per-layer inputs == applying the layers one after another (values and the
+    gradient with respect to every layer's parameters, float64 NumPy loop as the reference); dropout keys
+    travel with their layer."""
+    rng = np.random.default_rng(seed)
+    per = []
+    for i in range(n):
+        p = {"w": jnp.asarray(rng.normal(0, 0.5, (3, 3)), jnp.float32), "b": jnp.asarray(rng.normal(0, 0.5, 3),
+                                                                                         jnp.float32)}
+        per.append((p, jax.random.key(seed % 1000 + i) if with_keys else None))
+    x0 = jnp.asarray(rng.normal(size=(2, 3)), jnp.float32)
+
+    def layer(pk, x):
+        p, k = pk
+        h = jnp.tanh(x @ p["w"] + p["b"])
+        return h if k is None else h * (1.0 + 0.1 * jax.random.uniform(k, h.shape))
+
+    def loss(per, x):
+        return jnp.sum(L.scan_layers(layer, per, x) ** 2)
+
+    out = jax.jit(lambda per, x: L.scan_layers(layer, per, x))(per, x0)
+    x = np.asarray(x0, np.float64)
+    for p, k in per:
+        h = np.tanh(x @ np.asarray(p["w"], np.float64) + np.asarray(p["b"], np.float64))
+        x = h if k is None else h * (1.0 + 0.1 * np.asarray(jax.random.uniform(k, h.shape), np.float64))
+    np.testing.assert_allclose(np.asarray(out), x, rtol=1e-5, atol=1e-6)
+    if n:
+        def loop_loss(per, x):
+            for pk in per:
+                x = layer(pk, x)
+            return jnp.sum(x ** 2)
+        ps, ks = [p for p, _ in per], [k for _, k in per]
+        g_scan = jax.grad(lambda ps, x: loss(list(zip(ps, ks)), x))(ps, x0)
+        g_loop = jax.grad(lambda ps, x: loop_loss(list(zip(ps, ks)), x))(ps, x0)
+        for a, b in zip(jax.tree_util.tree_leaves(g_scan), jax.tree_util.tree_leaves(g_loop)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
