@@ -287,12 +287,14 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     # outside the GIL, so on a multi-core host the second compile costs no wall time (on the lent GPUs the two
     # compiles are most of a run's time). Its input is spelled as shapes, since its state does not exist yet.
     pool = ThreadPoolExecutor(max_workers=1)
-    fin_future = None
-    if step < P + F and F > 0:
+    fin_future = eval_future = None
+    fin_args = lambda st: (fin_jit, st, data, np.int32(P), poison_array(tcfg, "finetune"))
+    if tcfg.compile_ahead and step < P + F and F > 0:
         fin_spec = _spec(jax.eval_shape(lambda s: fns.finetune_init(s["params"], finetune_key(s["key"])), state),
                          state)
-        fin_future = pool.submit(_compile_timed, fin_jit, fin_spec, data, np.int32(P), poison_array(tcfg, "finetune"))
-    eval_future = pool.submit(_warm_up_eval, cfg) if evaluate and main_proc else None
+        fin_future = pool.submit(_compile_timed, *fin_args(fin_spec))
+    if tcfg.compile_ahead and evaluate and main_proc:
+        eval_future = pool.submit(_warm_up_eval, cfg)
     try:
         if phase == "pretrain" and step < P:
             t0 = time.perf_counter()
@@ -313,7 +315,8 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             t0 = time.perf_counter()
             bar.set_phase("finetune", _SHOW["finetune"])
             bar.write("compiling the fine-tuning step (teacher + student rollouts in the MJX environment) ...")
-            fin_c, timings["finetune_compile_s"] = fin_future.result()
+            fin_c, timings["finetune_compile_s"] = (fin_future.result() if fin_future is not None
+                                                    else _compile_timed(*fin_args(state)))
             timings["finetune_compile_wait_s"] = time.perf_counter() - t0
             bar.write(f"compiled in {timings['finetune_compile_s']:.0f} s (waited {timings['finetune_compile_wait_s']:.0f} s)")
             bar.restart_clock()

@@ -45,6 +45,8 @@ class TrainConfig:
     expert_stop_radius: float = 1.5      # the expert says STOP within this geodesic distance of the goal
     max_hops: int = 8                    # graph hops executed per planning step (continuous and discrete)
     remat: bool = True                   # jax.checkpoint around every planning step (memory bound)
+    compile_ahead: bool = True           # compile the fine-tuning step and the evaluation program in a worker
+                                         # thread while pretraining compiles and runs (experiments.train)
     # ------------------------------------------------------------------ wall-clock budgets (0: none)
     # Seconds of a phase's iterations (compilation excluded) after which the phase ends early, for runs that
     # must fit a fixed machine lease. The cut phase counts as complete: its last checkpoint carries the
