@@ -19,12 +19,12 @@ import argparse
 import dataclasses
 import json
 import sys
-import time
 
 import jax
 import numpy as np
 
 from .bench_train import _NO_POISON, _setup, _timed
+from .make_train import compile_timed
 
 __all__ = ["measure", "format_scaling", "main"]
 
@@ -48,9 +48,8 @@ def measure(cfg, phase: str, n: int, iters: int) -> tuple[dict, dict]:
     else:
         jitted, args = fin, (np.int32(0), _NO_POISON)
         state = fns.finetune_init(state["params"], state["key"])
-    t0 = time.perf_counter()
-    compiled = jitted.lower(state, data, *args).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, times = compile_timed(jitted, (state, data, *args))
+    compile_s = times["compile_s"]
     one, _ = compiled(state, data, *args)
     params = jax.device_get(one["params"])
     out, _ = _timed(compiled, state, data, args, iters)

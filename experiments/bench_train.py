@@ -76,22 +76,6 @@ def parse_variants(spec: str) -> list[dict]:
     return out
 
 
-def compile_timed(jitted, args, options: dict | None = None) -> tuple[object, dict]:
-    """Trace, lower and compile `jitted` at `args`, timing each -> (compiled, {'trace_s', 'lower_s', 'hlo_lines',
-    'compile_s' (tracing + lowering + XLA compilation, the time a first call waits), 'xla_compile_s'})."""
-    t0 = time.perf_counter()
-    traced = jitted.trace(*args)
-    t1 = time.perf_counter()
-    lowered = traced.lower()
-    t2 = time.perf_counter()
-    lines = lowered.as_text().count("\n")
-    t3 = time.perf_counter()
-    compiled = lowered.compile(compiler_options=options or None)
-    t4 = time.perf_counter()
-    return compiled, {"trace_s": t1 - t0, "lower_s": t2 - t1, "hlo_lines": lines, "xla_compile_s": t4 - t3,
-                      "compile_s": (t2 - t0) + (t4 - t3), "xla_options": dict(options or {})}
-
-
 def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
     state, m = compiled(state, data, *args)              # warm-up
     jax.block_until_ready(m)
@@ -109,13 +93,14 @@ def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
 
 def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, variants=({},)) -> dict:
     """Compile once per variant of XLA options (the first is the one timed; iters=0: compile only)."""
+    from .make_train import compile_timed
     compiles = []
-    compiled = None
     for k, opts in enumerate(variants):
-        c, times = compile_timed(jitted, (state, data, *args), opts)
+        c, times = compile_timed(jitted, (state, data, *args), opts, count_lines=True)
         print(f"{phase}: compiled with {opts or 'default options'}: {json.dumps(times)}", flush=True)
         compiles.append(times)
-        compiled = c if k == 0 else compiled
+        if k == 0:
+            compiled = c
     out = _timed(compiled, state, data, args, iters)[0] if iters > 0 else {
         "iterations": 0, "seconds": 0.0, "it_per_s": float("nan"), "agent_steps_per_s": float("nan"),
         "low_level_steps_per_s": float("nan"), "last_total": float("nan")}

@@ -38,6 +38,7 @@ in its metrics), so the trainer can stop with the last good parameters.
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Callable, NamedTuple
 
 import jax
@@ -59,7 +60,7 @@ from .train_data import TrainData, episode_batch
 
 __all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "pretrain_optim",
            "finetune_optim", "poison_array", "PRETRAIN_TERMS", "FINETUNE_TERMS", "ground_truth_poses", "og_target",
-           "per_example_intermediate", "sample_indices"]
+           "per_example_intermediate", "sample_indices", "compile_timed"]
 
 TASKS = ("mlm", "sap", "og", "none")
 PERCEPTION_MODULES = (("perception", "backbone"), ("perception", "bev_encoder"), ("perception", "object_decoder"),
@@ -362,6 +363,25 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
 
     return TrainFns(init=init, pretrain_step=pretrain_step, finetune_init=finetune_init, finetune_step=finetune_step,
                     masks=masks_for, env=env, tasks=TASKS, task_probs=probs)
+
+
+def compile_timed(jitted, args, options: dict | None = None, count_lines: bool = False) -> tuple[object, dict]:
+    """Trace, lower and compile `jitted` at `args` (arrays or ShapeDtypeStructs), timing each -> (compiled,
+    {'trace_s', 'lower_s', 'xla_compile_s', 'compile_s' (their sum: what a first call waits), 'xla_options'} and,
+    with count_lines, 'hlo_lines' (the StableHLO module's size; printing it takes seconds for `paper`, not
+    counted in the times)). options: XLA debug options for `Lowered.compile(compiler_options=...)`."""
+    t0 = time.perf_counter()
+    traced = jitted.trace(*args)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    compiled = lowered.compile(compiler_options=options or None)
+    t3 = time.perf_counter()
+    times = {"trace_s": t1 - t0, "lower_s": t2 - t1, "xla_compile_s": t3 - t2, "compile_s": t3 - t0,
+             "xla_options": dict(options or {})}
+    if count_lines:
+        times["hlo_lines"] = lowered.as_text().count("\n")
+    return compiled, times
 
 
 def jit_steps(fns: TrainFns, mesh=None, donate: bool = False):

@@ -94,10 +94,10 @@ def shard_batch(tree, mesh: Mesh | None):
 def init_on_host(init_fn, mesh: Mesh | None = None):
     """init_fn() run on the host CPU, its result put on the default device (replicated over `mesh` when given).
 
-    Parameter initialisation is one jitted program of many random draws, run once per run; on a GPU its XLA
-    compile dominated (81 s on an H100 for `paper`) while the CPU backend compiles it in a fraction of that and
-    draws 54M numbers in well under a second. Threefry is integer arithmetic, so the keys and bits are the ones
-    the GPU would draw."""
+    Parameter initialisation is one jitted program of many random draws, run once per run: it took 81 s on an
+    H100 for `paper` (compile and run were not timed apart there), while the CPU backend compiles it in 16.5 s
+    and draws the 54M numbers in well under a second. Threefry is integer arithmetic, so the keys and bits are
+    the ones the GPU would draw."""
     cpu = jax.devices("cpu")[0]
     with jax.default_device(cpu):
         out = init_fn()

@@ -93,12 +93,6 @@ def _spec(shapes, like):
                                   shapes, like)
 
 
-def _compile_timed(jitted, *args):
-    """(jitted lowered and compiled at args, seconds it took)."""
-    t0 = time.perf_counter()
-    return jitted.lower(*args).compile(), time.perf_counter() - t0
-
-
 def _warm_up_eval(cfg) -> float | None:
     """Compile the end-of-run evaluation's program (experiments.evaluate.warm_up); None when it is not in."""
     try:
@@ -167,7 +161,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
     docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch."""
     from .build_dataset import build as build_dataset
-    from .make_train import jit_steps, make_train, poison_array
+    from .make_train import compile_timed, jit_steps, make_train, poison_array
     from .train_data import load_train_data
 
     parallel.maybe_initialize_distributed()
@@ -190,8 +184,9 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     build_dataset(cfg, out_root=tcfg.data_root, progress=progress)
     t0 = time.perf_counter()
     mesh = parallel.make_mesh() if len(jax.devices()) > 1 else None
-    data = load_train_data(cfg)
-    data = parallel.replicate(data, mesh) if mesh is not None else jax.device_put(data)
+    place = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (
+        lambda t: jax.device_put(t, jax.devices()[0]))
+    data = place(load_train_data(cfg))
     log(f"data: {data.ep_house.shape[0]} {tcfg.family} train episodes in {data.house_model['geom_pos'].shape[0]} "
         f"houses ({time.perf_counter() - t0:.1f} s); devices: {len(jax.devices())} x {jax.devices()[0].platform}")
 
@@ -223,7 +218,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                                        "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
                                        "host": platform.node(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
                                        "resumed_from": latest})
-    state = parallel.replicate(state, mesh) if mesh is not None else jax.device_put(state, jax.devices()[0])
+    state = place(state)
 
     jsonl = JsonlLog(out / "train.jsonl", truncate_after=step if latest is not None else None)
     bar = Progress(P + F, start=step, desc=phase, show=_SHOW[phase], disable=not progress)
@@ -281,18 +276,16 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                 "agent_steps_per_s": agent_steps / t_run if t_run else 0.0,
                 "low_level_steps_per_s": low_steps / t_run if t_run else 0.0, "stopped_early": stopped_early}
 
-    place = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (
-        lambda t: jax.device_put(t, jax.devices()[0]))
     # The fine-tuning step compiles in a worker thread while the pretraining step compiles and runs: XLA compiles
     # outside the GIL, so on a multi-core host the second compile costs no wall time (on the lent GPUs the two
     # compiles are most of a run's time). Its input is spelled as shapes, since its state does not exist yet.
     pool = ThreadPoolExecutor(max_workers=1)
     fin_future = eval_future = None
-    fin_args = lambda st: (fin_jit, st, data, np.int32(P), poison_array(tcfg, "finetune"))
+    fin_args = lambda st: (fin_jit, (st, data, np.int32(P), poison_array(tcfg, "finetune")))
     if tcfg.compile_ahead and step < P + F and F > 0:
         fin_spec = _spec(jax.eval_shape(lambda s: fns.finetune_init(s["params"], finetune_key(s["key"])), state),
                          state)
-        fin_future = pool.submit(_compile_timed, *fin_args(fin_spec))
+        fin_future = pool.submit(compile_timed, *fin_args(fin_spec))
     if tcfg.compile_ahead and evaluate and main_proc:
         eval_future = pool.submit(_warm_up_eval, cfg)
     try:
@@ -315,8 +308,8 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             t0 = time.perf_counter()
             bar.set_phase("finetune", _SHOW["finetune"])
             bar.write("compiling the fine-tuning step (teacher + student rollouts in the MJX environment) ...")
-            fin_c, timings["finetune_compile_s"] = (fin_future.result() if fin_future is not None
-                                                    else _compile_timed(*fin_args(state)))
+            fin_c, fin_times = fin_future.result() if fin_future is not None else compile_timed(*fin_args(state))
+            timings["finetune_compile_s"] = fin_times["compile_s"]
             timings["finetune_compile_wait_s"] = time.perf_counter() - t0
             bar.write(f"compiled in {timings['finetune_compile_s']:.0f} s (waited {timings['finetune_compile_wait_s']:.0f} s)")
             bar.restart_clock()
