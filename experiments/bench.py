@@ -9,6 +9,11 @@ env   physics env-steps/s and panoramic renders/s (and rays/s) of the batched MJ
 
     python -m experiments.bench env [--batch 1,8,64] [--views 12 --hw 64] [--out bench_env.json]
 
+optim one AdamW update over a config's whole parameter tree, per leaf (the project's `adamw_update`) against
+      the same arithmetic over one raveled vector: StableHLO lines, lower and XLA compile time, call time.
+
+    python -m experiments.bench optim [--config paper] [--out bench_optim.json]
+
 Other benchmarks (model, train) register themselves in SUBCOMMANDS with (add_arguments, run).
 """
 from __future__ import annotations
@@ -179,6 +184,93 @@ def _print_row(row, _printed=[False]):
 
 
 register("env", _env_arguments, _run_env)
+
+
+# ---------------------------------------------------------------------------------------- optim
+def _optim_arguments(p: argparse.ArgumentParser):
+    p.add_argument("--config", default="tiny", help="config preset whose model's parameter tree is updated")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="bench_optim.json")
+
+
+def _flat_adamw(cfg, params, mu, nu, grads, step, loss):
+    """The AdamW step of `p3nav_jax.optim.adamw_update` (every leaf trainable, rank >= 2 decayed, global-norm
+    clip, non-finite guard) written over ONE raveled vector: the baseline against which the per-leaf update's
+    program size and compile time are compared. mu, nu: (N,) float32 -> (params, mu, nu, step)."""
+    from jax.flatten_util import ravel_pytree
+    from p3nav_jax.optim import make_schedule
+
+    leaves = jax.tree.leaves(params)
+    decay = jnp.asarray(np.concatenate([np.full(x.size, x.ndim >= 2) for x in leaves]))
+    p, unravel = ravel_pytree(params)
+    g = ravel_pytree(grads)[0]
+    norm = jnp.sqrt(jnp.sum(jnp.square(g)))
+    if cfg.clip_norm is not None and cfg.clip_norm > 0:
+        g = g * jnp.where(norm > cfg.clip_norm, cfg.clip_norm / jnp.maximum(norm, 1e-30), 1.0)
+    lr, t = make_schedule(cfg)(step), (step + 1).astype(jnp.float32)
+    mu2, nu2 = cfg.b1 * mu + (1 - cfg.b1) * g, cfg.b2 * nu + (1 - cfg.b2) * jnp.square(g)
+    pw = jnp.where(decay, p - lr * cfg.weight_decay * p, p)
+    pw = pw - lr * (mu2 / (1 - cfg.b1 ** t)) / (jnp.sqrt(nu2 / (1 - cfg.b2 ** t)) + cfg.eps)
+    ok = jnp.isfinite(loss) & jnp.isfinite(norm)
+    return (unravel(jnp.where(ok, pw, p)), jnp.where(ok, mu2, mu), jnp.where(ok, nu2, nu),
+            step + ok.astype(jnp.int32))
+
+
+def _compile_and_time(fn, args, repeats):
+    t0 = time.perf_counter()
+    lowered = jax.jit(fn).lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    _, run, out = _timed(compiled, *args, repeats=repeats)
+    return dict(lower_s=t1 - t0, xla_compile_s=t2 - t1, call_s=run,
+                stablehlo_lines=len(lowered.as_text().splitlines())), out
+
+
+def _run_optim(args) -> dict:
+    """Compile and run time of one AdamW update over the config's whole parameter tree: the project's
+    per-leaf `adamw_update` against the same arithmetic over one raveled vector (`_flat_adamw`), in one run.
+    The two results are checked to agree, so the baseline is the same computation."""
+    from experiments.configs import get_config
+    from experiments.make_train import pretrain_optim
+    from p3nav_jax import model as model_lib
+    from p3nav_jax.optim import adamw_init, adamw_update
+
+    cfg = get_config(args.config, args.set)
+    ocfg = pretrain_optim(cfg)
+    params = jax.jit(lambda k: model_lib.init(k, cfg.model))(jax.random.key(0))
+    grads = jax.tree.map(lambda x: 1e-3 * jnp.cos(x), params)
+    opt, loss = adamw_init(params), jnp.float32(1.0)
+    n = sum(x.size for x in jax.tree.leaves(params))
+    per_leaf = lambda pr, st, gr, l: adamw_update(gr, st, pr, ocfg, guard=l)[:2]
+    row_leaf, (p_leaf, _) = _compile_and_time(per_leaf, (params, opt, grads, loss), args.repeats)
+    flat = lambda pr, mu, nu, gr, st, l: _flat_adamw(ocfg, pr, mu, nu, gr, st, l)
+    zeros = jnp.zeros((n,), jnp.float32)
+    row_flat, (p_flat, *_) = _compile_and_time(flat, (params, zeros, zeros, grads, jnp.int32(0), loss),
+                                               args.repeats)
+    diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(p_leaf), jax.tree.leaves(p_flat)))
+    if diff > 1e-6:
+        raise AssertionError(f"the flat baseline disagrees with adamw_update by {diff:g}")
+    rows = {"per_leaf": row_leaf, "flat": row_flat}
+    print(f"{'update':>8} | {'lines':>7} {'lower s':>7} {'XLA s':>6} {'call ms':>8}")
+    for name, r in rows.items():
+        print(f"{name:>8} | {r['stablehlo_lines']:>7} {r['lower_s']:>7.1f} {r['xla_compile_s']:>6.1f} "
+              f"{1e3 * r['call_s']:>8.2f}")
+    out = dict(benchmark="optim", device=_device(), config=args.config, overrides=args.set,
+               leaves=len(jax.tree.leaves(params)), parameters=n, max_abs_param_diff=diff, results=rows,
+               xla_compile_ratio_per_leaf_over_flat=row_leaf["xla_compile_s"] / row_flat["xla_compile_s"],
+               call_ratio_per_leaf_over_flat=row_leaf["call_s"] / row_flat["call_s"])
+    print(f"per-leaf / flat: XLA compile x{out['xla_compile_ratio_per_leaf_over_flat']:.2f}, "
+          f"call x{out['call_ratio_per_leaf_over_flat']:.2f}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=2)
+        print(f"wrote {args.out}")
+    return out
+
+
+register("optim", _optim_arguments, _run_optim)
 
 
 # ---------------------------------------------------------------------------------------- main

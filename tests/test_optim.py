@@ -266,3 +266,25 @@ def test_state_is_a_pytree_and_bf16_params(jit_update):
     new, st, _ = jit_update(jax.tree.map(jnp.ones_like, bf), adamw_init(bf), bf, CFG_COS)
     assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(new))
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(st["mu"]))
+
+
+def test_benchmark_flat_baseline_matches_numpy_reference():
+    """`bench optim` compares adamw_update with one raveled-vector AdamW; that baseline must be the same update."""
+    from experiments.bench import _flat_adamw
+
+    params, grads = _params(), _grad_seq(_params())
+    decay = _flat(decay_mask(params))
+    p_ref = _ref_adamw(params, grads, CFG_COS, decay, {k: True for k in decay})[0]
+    n = sum(x.size for x in jax.tree.leaves(params))
+    mu = nu = jnp.zeros((n,), jnp.float32)
+    step, p = jnp.int32(0), params
+    flat_step = jax.jit(functools.partial(_flat_adamw, CFG_COS))
+    for g in grads:
+        p, mu, nu, step = flat_step(p, mu, nu, g, step, jnp.float32(1.0))
+    got = _flat(p)
+    for k in p_ref:
+        np.testing.assert_allclose(got[k], p_ref[k], rtol=2e-5, atol=2e-6, err_msg=str(k))
+    assert int(step) == N_STEPS
+    p_nan, *_, step_nan = flat_step(params, mu, nu, grads[0], step, jnp.float32(np.nan))
+    assert int(step_nan) == N_STEPS and all(np.array_equal(a, b) for a, b in
+                                            zip(jax.tree.leaves(p_nan), jax.tree.leaves(params)))
