@@ -3,7 +3,7 @@
 # 650 MB checkpoint nor a compile cache can travel between calls, so nothing can be resumed on the next one):
 # install the carried wheels, build a reduced SynR2R-CE dataset, pretrain and fine-tune under time budgets,
 # evaluate val_unseen (the model and the shortest-path expert), and leave logs, summary, tables and the picture
-# strip of one evaluated episode in $OUT.
+# strip of one evaluated episode in $OUT/run.
 #
 #   carry: .whl (mujoco, mujoco-mjx, trimesh, glfw wheels for cp312) and .textmodel
 #          (python -m experiments.pack_text_model .textmodel); both are git-ignored. See README "Running on a GPU".
@@ -34,8 +34,15 @@ JAX_PLATFORMS=cpu python3 -m experiments.build_dataset --config paper $D --worke
   || { tail -20 "$OUT/build.log"; exit 1; }
 echo "data built at $(( $(date +%s) - T0 )) s"
 export XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false --xla_gpu_enable_llvm_module_compilation_parallelism=true"
+# The run directory lives in $OUT so that logs, summary, tables and pictures come back even when the call is cut
+# short; its checkpoint folders are links to /tmp (the device tool returns no links, and a paper checkpoint is
+# 650 MB).
+RUN=$OUT/run
+mkdir -p "$RUN" /tmp/ckpt/checkpoints /tmp/ckpt/pretrained
+ln -sfn /tmp/ckpt/checkpoints "$RUN/checkpoints"
+ln -sfn /tmp/ckpt/pretrained "$RUN/pretrained"
 REM=$(( LIMIT - ($(date +%s) - T0) ))
-timeout "$REM" python3 -m experiments.train --config paper $D --out /tmp/run --quiet \
+timeout "$REM" python3 -m experiments.train --config paper $D --out "$RUN" --quiet \
   --set env.mode=discrete --set env.agent.solver_iterations=2 \
   --set train.pretrain_iters=5000 --set train.perception_iters=50 --set train.pretrain_seconds="${PRETRAIN_S:-60}" \
   --set train.finetune_iters=2000 --set train.finetune_seconds="${FINETUNE_S:-40}" --set train.ckpt_every=100000 \
@@ -43,6 +50,4 @@ timeout "$REM" python3 -m experiments.train --config paper $D --out /tmp/run --q
   --set eval.pictures=1 \
   2>&1 | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/train.log"
 echo "script done at $(( $(date +%s) - T0 )) s"
-cp /tmp/run/*.json* /tmp/run/*.md /tmp/run/*.png "$OUT"/ 2>/dev/null
-cp -r /tmp/run/pictures "$OUT"/ 2>/dev/null
-ls -la "$OUT"
+ls -la "$RUN" "$RUN/pictures" 2>/dev/null
