@@ -52,6 +52,13 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
+def _write_out(out: dict, path: str | None):
+    if path:
+        with open(path, "w") as f:
+            json.dump(out, f, indent=2)
+        print(f"wrote {path}")
+
+
 # ----------------------------------------------------------------------------------------- env
 def _env_arguments(p: argparse.ArgumentParser):
     p.add_argument("--config", default="tiny", help="config preset whose env section (houses, agent) is used")
@@ -158,10 +165,7 @@ def _run_env(args) -> dict:
     out = dict(benchmark="env", device=_device(), config=args.config, overrides=args.set, views=args.views, hw=args.hw,
                actions_per_call=n_act, substeps_per_action=cfg.agent.physics_substeps,
                geoms=int(env.mj_model.ngeom), results=results)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=2)
-        print(f"wrote {args.out}")
+    _write_out(out, args.out)
     return out
 
 
@@ -199,13 +203,13 @@ def _flat_adamw(cfg, params, mu, nu, grads, step, loss):
     clip, non-finite guard) written over ONE raveled vector: the baseline against which the per-leaf update's
     program size and compile time are compared. mu, nu: (N,) float32 -> (params, mu, nu, step)."""
     from jax.flatten_util import ravel_pytree
-    from p3nav_jax.optim import make_schedule
+    from p3nav_jax.optim import decay_mask, global_norm, make_schedule
 
-    leaves = jax.tree.leaves(params)
-    decay = jnp.asarray(np.concatenate([np.full(x.size, x.ndim >= 2) for x in leaves]))
+    decay = jnp.asarray(np.concatenate([np.full(x.size, d) for x, d in zip(jax.tree.leaves(params),
+                                                                           jax.tree.leaves(decay_mask(params)))]))
     p, unravel = ravel_pytree(params)
     g = ravel_pytree(grads)[0]
-    norm = jnp.sqrt(jnp.sum(jnp.square(g)))
+    norm = global_norm(g)
     if cfg.clip_norm is not None and cfg.clip_norm > 0:
         g = g * jnp.where(norm > cfg.clip_norm, cfg.clip_norm / jnp.maximum(norm, 1e-30), 1.0)
     lr, t = make_schedule(cfg)(step), (step + 1).astype(jnp.float32)
@@ -218,14 +222,11 @@ def _flat_adamw(cfg, params, mu, nu, grads, step, loss):
 
 
 def _compile_and_time(fn, args, repeats):
-    t0 = time.perf_counter()
-    lowered = jax.jit(fn).lower(*args)
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
+    """(make_train.compile_timed's times with 'hlo_lines' and 'call_s', the compiled function's output)."""
+    from experiments.make_train import compile_timed
+    compiled, times = compile_timed(jax.jit(fn), args, count_lines=True)
     _, run, out = _timed(compiled, *args, repeats=repeats)
-    return dict(lower_s=t1 - t0, xla_compile_s=t2 - t1, call_s=run,
-                stablehlo_lines=len(lowered.as_text().splitlines())), out
+    return {**times, "call_s": run}, out
 
 
 def _run_optim(args) -> dict:
@@ -253,9 +254,9 @@ def _run_optim(args) -> dict:
     if diff > 1e-6:
         raise AssertionError(f"the flat baseline disagrees with adamw_update by {diff:g}")
     rows = {"per_leaf": row_leaf, "flat": row_flat}
-    print(f"{'update':>8} | {'lines':>7} {'lower s':>7} {'XLA s':>6} {'call ms':>8}")
+    print(f"{'update':>8} | {'lines':>7} {'trace s':>7} {'lower s':>7} {'XLA s':>6} {'call ms':>8}")
     for name, r in rows.items():
-        print(f"{name:>8} | {r['stablehlo_lines']:>7} {r['lower_s']:>7.1f} {r['xla_compile_s']:>6.1f} "
+        print(f"{name:>8} | {r['hlo_lines']:>7} {r['trace_s']:>7.1f} {r['lower_s']:>7.1f} {r['xla_compile_s']:>6.1f} "
               f"{1e3 * r['call_s']:>8.2f}")
     out = dict(benchmark="optim", device=_device(), config=args.config, overrides=args.set,
                leaves=len(jax.tree.leaves(params)), parameters=n, max_abs_param_diff=diff, results=rows,
@@ -263,10 +264,7 @@ def _run_optim(args) -> dict:
                call_ratio_per_leaf_over_flat=row_leaf["call_s"] / row_flat["call_s"])
     print(f"per-leaf / flat: XLA compile x{out['xla_compile_ratio_per_leaf_over_flat']:.2f}, "
           f"call x{out['call_ratio_per_leaf_over_flat']:.2f}")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=2)
-        print(f"wrote {args.out}")
+    _write_out(out, args.out)
     return out
 
 
