@@ -308,6 +308,12 @@ def _family_episodes(cfg, prep: Prepared, fam: str) -> list[R.HostEpisode]:
     return prep.episodes[fam]
 
 
+def _check_prepared(prep: Prepared, split: str, record: bool) -> None:
+    if prep.split != split or prep.spec.record != bool(record):
+        raise ValueError(f"prepared is for split {prep.split!r}, record={prep.spec.record}; asked for "
+                         f"{split!r}, record={bool(record)}")
+
+
 def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", *, policy: str = "model",
                    root=None, max_episodes: int | None = None, record: bool = False, key=None,
                    progress: bool = False, prepared: Prepared | None = None,
@@ -327,9 +333,7 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     fam = R.canonical_family(family)
     tokenize = make_tokenizer(cfg)
     prep = prepared or prepare(cfg, split, root, max_episodes, record, tokenize)
-    if prep.split != split or prep.spec.record != bool(record):
-        raise ValueError(f"prepared is for split {prep.split!r}, record={prep.spec.record}; asked for "
-                         f"{split!r}, record={bool(record)}")
+    _check_prepared(prep, split, record)
     episodes = _family_episodes(cfg, prep, fam)
     if episode_ids is not None:
         wanted = [str(i) for i in episode_ids]
@@ -356,14 +360,16 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     return metrics, records
 
 
-def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, record: bool = False) -> float:
+def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, record: bool = False,
+            prepared: Prepared | None = None) -> float:
     """Compile the rollout program that `evaluate(cfg, params, split)` will use (same sizes and spec, so the same
     jit cache entry) by running one batch of the random baseline on zero parameters; returns the seconds taken.
     The trainer calls it in a worker thread while training runs, so the evaluation at the end does not wait for
-    its compile."""
+    its compile; it passes `prepared` (a `prepare(...)` of the split) and hands it on to that evaluation."""
     t0 = time.perf_counter()
     tokenize = make_tokenizer(cfg)
-    prep = prepare(cfg, split, root, record=record, tokenize=tokenize)
+    prep = prepared or prepare(cfg, split, root, record=record, tokenize=tokenize)
+    _check_prepared(prep, split, record)
     episodes = _family_episodes(cfg, prep, R.canonical_family(family))[:cfg.eval.batch_size]
     if episodes:
         R.run_batches(cfg, baseline_params(cfg), episodes, "random", prep.spec, prep.sizes, tokenize, prep.tables)

@@ -93,13 +93,17 @@ def _spec(shapes, like):
                                   shapes, like)
 
 
-def _warm_up_eval(cfg) -> float | None:
-    """Compile the end-of-run evaluation's program (experiments.evaluate.warm_up); None when it is not in."""
+def _warm_up_eval(cfg):
+    """Prepare the end-of-run evaluation's split and compile its program (experiments.evaluate.warm_up)
+    -> (seconds, the Prepared split for `_evaluate`), or None when the evaluation is not in."""
     try:
-        from .evaluate import warm_up
+        from .evaluate import prepare, warm_up
     except ImportError:
         return None
-    return warm_up(cfg, cfg.eval.split, cfg.train.family, record=cfg.eval.pictures > 0)
+    t0 = time.perf_counter()
+    prep = prepare(cfg, cfg.eval.split, record=cfg.eval.pictures > 0)
+    warm_up(cfg, cfg.eval.split, cfg.train.family, record=cfg.eval.pictures > 0, prepared=prep)
+    return time.perf_counter() - t0, prep
 
 
 def _compile_detail(t: dict) -> str:
@@ -148,15 +152,16 @@ def _eval_policies(cfg) -> tuple[str, ...]:
     return ("model",) + tuple(cfg.eval.train_baselines)
 
 
-def _evaluate(cfg, params, out: Path, log) -> str | None:
-    """The evaluation issue's metric table for the trained family, or a message when it is not in yet."""
+def _evaluate(cfg, params, out: Path, log, prepared=None) -> str | None:
+    """The evaluation issue's metric table for the trained family, or a message when it is not in yet
+    (`prepared`: the split as `_warm_up_eval` prepared it, so it is not loaded twice)."""
     try:
         from .evaluate import evaluate, format_tables, prepare
     except ImportError as e:
         log(f"evaluation is not in yet (experiments.evaluate: {e}); skipping the metric table")
         return None
     record = cfg.eval.pictures > 0
-    prep = prepare(cfg, cfg.eval.split, record=record)      # shared with the pictures
+    prep = prepared or prepare(cfg, cfg.eval.split, record=record)      # shared with the pictures
     results, records = evaluate(cfg, params, cfg.eval.split, families=(cfg.train.family,),
                                 policies=_eval_policies(cfg), record=record, progress=False,
                                 name_of=lambda p: _ROW_NAMES.get(p, p), prepared=prep)
@@ -365,11 +370,14 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                 f"steps/s (compile {timings.get(ph + '_compile_s', 0):.0f} s); last losses: "
                 f"{format_losses(shown, _SHOW[ph])}")
     if evaluate and main_proc:
+        warmed = None
         if eval_future is not None and not eval_future.cancelled():
-            timings["eval_warm_up_s"] = eval_future.result()     # compiled during training
+            warmed = eval_future.result()                        # prepared and compiled during training
+        if warmed is not None:
+            timings["eval_warm_up_s"] = warmed[0]
         t0 = time.perf_counter()
         params = jax.device_get(state["params"])
-        _evaluate(cfg, params, out, log)
+        _evaluate(cfg, params, out, log, prepared=None if warmed is None else warmed[1])
         timings["eval_s"] = time.perf_counter() - t0
         _write_json(out / "summary.json", {**summary, "timings": timings})
     log(f"run directory {out} ({time.perf_counter() - t_start:.0f} s in all)")

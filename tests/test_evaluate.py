@@ -393,14 +393,19 @@ def test_visualize_writes_png_and_mp4(root, prep, params, tmp_path):
     assert ckpt.endswith("ckpt_00000007.npz")
 
 
-def test_trainer_evaluation_draws_pictures_through_the_same_program(runs, root, prep, params, tmp_path):
+def test_trainer_evaluation_draws_pictures_through_the_same_program(runs, root, prep, params, tmp_path,
+                                                                    monkeypatch):
     """eval.pictures = N: the trainer's end-of-run evaluation records (the record=True program compiled above, no
-    second one) and writes the strip and video of its first N model episodes."""
+    second one) and writes the strip and video of its first N model episodes; it uses the split its warm-up
+    prepared instead of loading it again."""
     from experiments import train as T
     cfg = apply_overrides(CFG, ["eval.pictures=2", "eval.train_baselines=expert", f"train.data_root={root.parent}"])
     fn = R.rollout_fn(CFG, prep.spec)
     before = fn._cache_size()
-    md = T._evaluate(cfg, params, tmp_path, log=lambda s: None)
+    seconds, warmed = T._warm_up_eval(cfg)
+    assert seconds > 0 and warmed.split == cfg.eval.split and warmed.spec.record
+    monkeypatch.setattr(EV, "prepare", lambda *a, **k: pytest.fail("the warmed-up split was prepared again"))
+    md = T._evaluate(cfg, params, tmp_path, log=lambda s: None, prepared=warmed)
     assert "**Table 2.**" in md and "Expert" in md
     assert fn._cache_size() == before
     first = [e.episode_id for e in EV._family_episodes(CFG, prep, "SynR2R-CE")[:2]]
