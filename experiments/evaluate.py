@@ -363,7 +363,9 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
 def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, record: bool = False,
             prepared: Prepared | None = None) -> float:
     """Compile the rollout program that `evaluate(cfg, params, split)` will use (same sizes and spec, so the same
-    jit cache entry) by running one batch of the random baseline on zero parameters; returns the seconds taken.
+    jit cache entry) by running one batch of the random baseline on zero parameters for a single planning step
+    (the step limit is a traced argument; a full batch of continuous-mode walking costs minutes on a GPU, where
+    MJX physics is latency bound); returns the seconds taken.
     The trainer calls it in a worker thread while training runs, so the evaluation at the end does not wait for
     its compile; it passes `prepared` (a `prepare(...)` of the split) and hands it on to that evaluation."""
     t0 = time.perf_counter()
@@ -372,7 +374,8 @@ def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, r
     _check_prepared(prep, split, record)
     episodes = _family_episodes(cfg, prep, R.canonical_family(family))[:cfg.eval.batch_size]
     if episodes:
-        R.run_batches(cfg, baseline_params(cfg), episodes, "random", prep.spec, prep.sizes, tokenize, prep.tables)
+        R.run_batches(cfg, baseline_params(cfg), episodes, "random", prep.spec, prep.sizes, tokenize, prep.tables,
+                      limit=1)
     return time.perf_counter() - t0
 
 

@@ -590,9 +590,11 @@ def family_metrics(family: str, metrics: dict) -> dict:
 
 
 def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: RolloutSpec, sizes: Sizes,
-                tokenize, tables=None, key=None, progress=None) -> list[tuple[list[HostEpisode], Any]]:
+                tokenize, tables=None, key=None, progress=None, limit: int | None = None
+                ) -> list[tuple[list[HostEpisode], Any]]:
     """Run every episode (one family) in batches of cfg.eval.batch_size through the compiled program.
-    tokenize(texts, max_len) -> (ids, mask) numpy. -> [(episodes of the batch, RolloutOutput as numpy)]."""
+    tokenize(texts, max_len) -> (ids, mask) numpy; limit: planning-step limit (default the family's; a traced
+    argument, so any value runs the same program). -> [(episodes of the batch, RolloutOutput as numpy)]."""
     if policy not in POLICY_ID:
         raise ValueError(f"policy = {policy!r}: expected one of {POLICIES}")
     fams = {e.family for e in episodes}
@@ -602,7 +604,7 @@ def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: Rol
     fn = rollout_fn(cfg, spec)
     bs = cfg.eval.batch_size
     key = jax.random.key(cfg.eval.seed) if key is None else key
-    limit = min(step_limit(cfg, fam), spec.max_steps)
+    limit = min(step_limit(cfg, fam) if limit is None else limit, spec.max_steps)
     params = jax.device_put(params)          # once, not per batch (checkpoints load as numpy)
     tables = None if tables is None else jax.device_put(tables)
     out = []

@@ -271,6 +271,12 @@ def test_warm_up_compiles_the_program_evaluate_uses(runs, root, prep):
     assert before == 1
     assert EV.warm_up(CFG, SPLIT, "r2r", root=root, record=True) > 0
     assert fn._cache_size() == before
+    # its single planning step: a traced limit, so the same program, every episode ending after one step
+    eps = EV._family_episodes(CFG, prep, "SynR2R-CE")[:3]
+    (_, out), = R.run_batches(CFG, EV.baseline_params(CFG), eps, "random", prep.spec, prep.sizes,
+                              EV.make_tokenizer(CFG), prep.tables, limit=1)
+    assert fn._cache_size() == before
+    assert (out.planning_steps[:len(eps)] == 1).all() and not out.trace["active"][1:].any()
 
 
 def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
