@@ -14,6 +14,11 @@ optim one AdamW update over a config's whole parameter tree, per leaf (the proje
 
     python -m experiments.bench optim [--config paper] [--out bench_optim.json]
 
+upsample  the waypoint heatmap head (transposed convolutions + MLP), forward and forward + backward, with the
+      project's sub-pixel `conv_transpose2d` against the same head through `lax.conv_transpose`.
+
+    python -m experiments.bench upsample [--config paper] [--batch 12] [--out bench_upsample.json]
+
 Other benchmarks (model, train) register themselves in SUBCOMMANDS with (add_arguments, run).
 """
 from __future__ import annotations
@@ -269,6 +274,73 @@ def _run_optim(args) -> dict:
 
 
 register("optim", _optim_arguments, _run_optim)
+
+
+# ---------------------------------------------------------------------------------------- upsample
+def _upsample_arguments(p: argparse.ArgumentParser):
+    p.add_argument("--config", default="tiny", help="config preset whose waypoint heatmap head is run")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--batch", type=int, default=12, help="panoramas (the paper's pretraining batch is 12)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="bench_upsample.json")
+
+
+def lax_conv_transpose2d(params, x, stride: int = 2, padding: str = "SAME"):
+    """`layers.conv_transpose2d` through `jax.lax.conv_transpose` (its former implementation): the baseline of
+    `bench upsample`. The kernel is flipped because lax correlates the dilated input with the kernel as given."""
+    from p3nav_jax.layers import _DIMS
+    return jax.lax.conv_transpose(x, params["w"][::-1, ::-1], (stride, stride), padding,
+                                  dimension_numbers=_DIMS) + params["b"]
+
+
+def _run_upsample(args) -> dict:
+    """Forward and forward + backward of the waypoint decoder's heatmap head (log2(U) transposed convolutions,
+    layer norm, ReLU, per-pixel MLP: `waypoint_decoder`'s tail) with `layers.conv_transpose2d` (sub-pixel form)
+    against the same head through `lax.conv_transpose`, in one run; outputs and gradients are checked to agree."""
+    from experiments.configs import get_config
+    from p3nav_jax import waypoint_decoder as wd
+    from p3nav_jax.layers import conv_transpose2d, layer_norm, mlp
+
+    mcfg = get_config(args.config, args.set).model
+    s, c = mcfg.bev_size, mcfg.d_model
+    params = wd.waypoint_decoder_init(jax.random.key(0), mcfg)
+    params = {"up": params["up"], "head": params["head"]}
+    x = jax.random.normal(jax.random.key(1), (args.batch, s, s, c), jnp.float32)
+
+    def head(convt):
+        def fn(p, y):
+            for i in range(wd.upsample_layers(mcfg)):
+                y = jax.nn.relu(layer_norm(p["up"][f"n{i}"], convt(p["up"][f"t{i}"], y, 2)))
+            return mlp(p["head"], y)[..., 0]
+        return fn
+
+    rows, outs = {}, {}
+    for name, convt in (("sub_pixel", conv_transpose2d), ("lax_conv_transpose", lax_conv_transpose2d)):
+        fwd = head(convt)
+        grad = jax.grad(lambda p, y, f=fwd: jnp.sum(jnp.sin(f(p, y))), (0, 1))
+        r_f, o_f = _compile_and_time(fwd, (params, x), args.repeats)
+        r_g, o_g = _compile_and_time(grad, (params, x), args.repeats)
+        rows[name] = {"forward": r_f, "forward_backward": r_g}
+        outs[name] = (o_f, o_g)
+    diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(outs["sub_pixel"]),
+                                                              jax.tree.leaves(outs["lax_conv_transpose"])))
+    scale = max(float(jnp.max(jnp.abs(a))) for a in jax.tree.leaves(outs["lax_conv_transpose"]))
+    if diff > 1e-4 * max(scale, 1.0):
+        raise AssertionError(f"the sub-pixel head disagrees with the lax.conv_transpose head by {diff:g}")
+    print(f"{'conv transpose':>18} | {'fwd ms':>8} {'fwd+bwd ms':>10} {'XLA s (f, f+b)':>15}")
+    for name, r in rows.items():
+        print(f"{name:>18} | {1e3 * r['forward']['call_s']:>8.2f} {1e3 * r['forward_backward']['call_s']:>10.2f} "
+              f"{r['forward']['xla_compile_s']:>7.1f} {r['forward_backward']['xla_compile_s']:>7.1f}")
+    ratio = rows["lax_conv_transpose"]["forward_backward"]["call_s"] / rows["sub_pixel"]["forward_backward"]["call_s"]
+    out = dict(benchmark="upsample", device=_device(), config=args.config, overrides=args.set, batch=args.batch,
+               input_shape=list(x.shape), heatmap_side=s * mcfg.waypoint_upsample, max_abs_diff=diff,
+               results=rows, fwd_bwd_speedup_sub_pixel_over_lax=ratio)
+    print(f"forward + backward: sub-pixel x{ratio:.1f} faster than lax.conv_transpose")
+    _write_out(out, args.out)
+    return out
+
+
+register("upsample", _upsample_arguments, _run_upsample)
 
 
 # ---------------------------------------------------------------------------------------- main

@@ -126,12 +126,36 @@ def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str
     Scatter form, per spatial axis: y[i*s + a - c] += x[i] @ w[a], outputs outside the result dropped,
     with c = max(k - s, 0) // 2 for SAME (the adjoint of `conv2d(., stride=s, padding="SAME")` with
     kernel w.transpose(0, 1, 3, 2)); VALID keeps everything (c = 0, size H*s + max(k - s, 0)).
-    `jax.lax.conv_transpose` correlates the stride-dilated input with the kernel as given, which is the
-    scatter of the spatially flipped kernel, so the kernel is flipped here to keep that orientation.
+
+    Computed in sub-pixel form: with a = s*q + r (the kernel zero-padded to m = ceil(k / s) taps per phase r),
+    the uncropped output row j*s + r is sum_q x[j - q] @ w[s*q + r], so ONE stride-1 convolution of the input
+    (padded by m - 1) with the phase-regrouped, flipped kernel yields all s*s phases as channels, and a
+    depth-to-space interleaves them. Why not `lax.conv_transpose`: its gradient with respect to the kernel is a
+    window-dilated convolution that XLA's CPU backend ran about 90x slower than the forward pass (the `paper`
+    waypoint heatmap head: 4.3 s of a 9.3 s perception forward + backward at batch 12); here both gradients are
+    ordinary convolutions.
     """
-    w = params["w"][::-1, ::-1]
-    y = jax.lax.conv_transpose(x, w, (stride, stride), padding, dimension_numbers=_DIMS)
-    return y + params["b"]
+    if padding not in ("SAME", "VALID"):
+        raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
+    w = params["w"]
+    kh, kw, ci, co = w.shape
+    s = stride
+    mh, mw = -(-kh // s), -(-kw // s)
+    w = jnp.pad(w, ((0, mh * s - kh), (0, mw * s - kw), (0, 0), (0, 0)))
+    k = w.reshape(mh, s, mw, s, ci, co)[::-1, :, ::-1]                       # (q, r, q, r, ci, co), q flipped
+    k = k.transpose(0, 2, 4, 1, 3, 5).reshape(mh, mw, ci, s * s * co)
+    n, h, wd = x.shape[:3]
+    zh, zw = h + mh - 1, wd + mw - 1
+    xp = jnp.pad(x, ((0, 0), (mh - 1, mh - 1), (mw - 1, mw - 1), (0, 0)))
+    # the stride-1 correlation as shifted slices and one matmul (im2col), whose kernel gradient is a matmul too
+    cols = jnp.concatenate([xp[:, i:i + zh, j:j + zw] for i in range(mh) for j in range(mw)], -1)
+    z = jnp.einsum("nhwk,ko->nhwo", cols, k.reshape(mh * mw * ci, s * s * co))
+    y = z.reshape(n, zh, zw, s, s, co).transpose(0, 1, 3, 2, 4, 5).reshape(n, zh * s, zw * s, co)
+    if padding == "SAME":
+        (ch, cw), (oh, ow) = (max(kh - s, 0) // 2, max(kw - s, 0) // 2), (h * s, wd * s)
+    else:
+        (ch, cw), (oh, ow) = (0, 0), (h * s + max(kh - s, 0), wd * s + max(kw - s, 0))
+    return y[:, ch:ch + oh, cw:cw + ow] + params["b"]
 
 
 # ------------------------------------------------------------------------------------------ layer stacks

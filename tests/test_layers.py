@@ -259,6 +259,21 @@ def test_conv_transpose2d_matches_reference(h, w, kh, kw, ci, co, stride, seed):
     np.testing.assert_allclose(y, conv_transpose2d_ref(x, pn["w"], pn["b"], stride), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("k,stride,padding", [(4, 2, "SAME"), (3, 2, "VALID"), (5, 3, "SAME"), (2, 1, "VALID")])
+def test_conv_transpose2d_gradients_match_lax_conv_transpose(k, stride, padding):
+    """The sub-pixel form against `lax.conv_transpose` (the baseline of `bench upsample`): values and both
+    gradients, in float64 (so the two are the same function, not merely close)."""
+    from experiments.bench import lax_conv_transpose2d
+    rng = np.random.default_rng(k + 7 * stride)
+    with jax.enable_x64(True):
+        p = {"w": jnp.asarray(rng.normal(size=(k, k, 3, 2))), "b": jnp.asarray(rng.normal(size=2))}
+        x = jnp.asarray(rng.normal(size=(2, 3, 4, 3)))
+        outs = [jax.value_and_grad(lambda q, y: jnp.sum(jnp.sin(f(q, y, stride, padding))), (0, 1))(p, x)
+                for f in (L.conv_transpose2d, lax_conv_transpose2d)]
+    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("k,stride", [(3, 2), (4, 2), (2, 2), (3, 1), (5, 3)])
 def test_conv_transpose2d_is_adjoint_of_conv2d(k, stride):
     """<conv2d(x; K), y> == <x, conv_transpose2d(y; K with channels swapped)> for SAME padding."""
