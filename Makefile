@@ -34,4 +34,4 @@ bench: $(VENV)/.installed
 	$(PY) -m experiments.bench
 
 clean:
-	rm -rf $(VENV) .jax_cache .pytest_cache .hypothesis
+	rm -rf $(VENV) .jax_cache .jax_cache_gpu .pytest_cache .hypothesis
