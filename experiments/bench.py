@@ -294,29 +294,22 @@ def lax_conv_transpose2d(params, x, stride: int = 2, padding: str = "SAME"):
 
 
 def _run_upsample(args) -> dict:
-    """Forward and forward + backward of the waypoint decoder's heatmap head (log2(U) transposed convolutions,
-    layer norm, ReLU, per-pixel MLP: `waypoint_decoder`'s tail) with `layers.conv_transpose2d` (sub-pixel form)
+    """Forward and forward + backward of the waypoint decoder's heatmap head (`waypoint_decoder.heatmap_head`:
+    log2(U) transposed convolutions, layer norm, ReLU, per-pixel MLP) with `layers.conv_transpose2d` (sub-pixel form)
     against the same head through `lax.conv_transpose`, in one run; outputs and gradients are checked to agree."""
     from experiments.configs import get_config
     from p3nav_jax import waypoint_decoder as wd
-    from p3nav_jax.layers import conv_transpose2d, layer_norm, mlp
+    from p3nav_jax.layers import conv_transpose2d
 
     mcfg = get_config(args.config, args.set).model
     s, c = mcfg.bev_size, mcfg.d_model
     params = wd.waypoint_decoder_init(jax.random.key(0), mcfg)
     params = {"up": params["up"], "head": params["head"]}
-    x = jax.random.normal(jax.random.key(1), (args.batch, s, s, c), jnp.float32)
-
-    def head(convt):
-        def fn(p, y):
-            for i in range(wd.upsample_layers(mcfg)):
-                y = jax.nn.relu(layer_norm(p["up"][f"n{i}"], convt(p["up"][f"t{i}"], y, 2)))
-            return mlp(p["head"], y)[..., 0]
-        return fn
+    x = jax.random.normal(jax.random.key(1), (args.batch, s * s, c), jnp.float32)
 
     rows, outs = {}, {}
     for name, convt in (("sub_pixel", conv_transpose2d), ("lax_conv_transpose", lax_conv_transpose2d)):
-        fwd = head(convt)
+        fwd = lambda p, y, ct=convt: wd.heatmap_head(p, y, mcfg, conv_t=ct)
         grad = jax.grad(lambda p, y, f=fwd: jnp.sum(jnp.sin(f(p, y))), (0, 1))
         r_f, o_f = _compile_and_time(fwd, (params, x), args.repeats)
         r_g, o_g = _compile_and_time(grad, (params, x), args.repeats)

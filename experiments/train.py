@@ -100,9 +100,9 @@ def _warm_up_eval(cfg):
         from .evaluate import prepare, warm_up
     except ImportError:
         return None
-    t0 = time.perf_counter()
-    prep = prepare(cfg, cfg.eval.split, record=cfg.eval.pictures > 0)
-    warm_up(cfg, cfg.eval.split, cfg.train.family, record=cfg.eval.pictures > 0, prepared=prep)
+    t0, record = time.perf_counter(), cfg.eval.pictures > 0
+    prep = prepare(cfg, cfg.eval.split, record=record)
+    warm_up(cfg, cfg.eval.split, cfg.train.family, record=record, prepared=prep)
     return time.perf_counter() - t0, prep
 
 

@@ -128,12 +128,13 @@ def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str
     kernel w.transpose(0, 1, 3, 2)); VALID keeps everything (c = 0, size H*s + max(k - s, 0)).
 
     Computed in sub-pixel form: with a = s*q + r (the kernel zero-padded to m = ceil(k / s) taps per phase r),
-    the uncropped output row j*s + r is sum_q x[j - q] @ w[s*q + r], so ONE stride-1 convolution of the input
+    the uncropped output row j*s + r is sum_q x[j - q] @ w[s*q + r], so ONE stride-1 correlation of the input
     (padded by m - 1) with the phase-regrouped, flipped kernel yields all s*s phases as channels, and a
-    depth-to-space interleaves them. Why not `lax.conv_transpose`: its gradient with respect to the kernel is a
-    window-dilated convolution that XLA's CPU backend ran about 90x slower than the forward pass (the `paper`
-    waypoint heatmap head: 4.3 s of a 9.3 s perception forward + backward at batch 12); here both gradients are
-    ordinary convolutions.
+    depth-to-space interleaves them. The correlation is written as m*m shifted slices and one matmul (im2col).
+    Why not a lax convolution: XLA's CPU backend computes the kernel gradient of `lax.conv_transpose` (and of
+    the same correlation through `lax.conv_general_dilated`) at about 1 GFLOP/s, some 90x the forward pass's time
+    (the `paper` waypoint heatmap head: 4.3 s of a 9.3 s perception forward + backward at batch 12); with the
+    matmul both gradients are matmuls (`python -m experiments.bench upsample`).
     """
     if padding not in ("SAME", "VALID"):
         raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
@@ -147,7 +148,6 @@ def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str
     n, h, wd = x.shape[:3]
     zh, zw = h + mh - 1, wd + mw - 1
     xp = jnp.pad(x, ((0, 0), (mh - 1, mh - 1), (mw - 1, mw - 1), (0, 0)))
-    # the stride-1 correlation as shifted slices and one matmul (im2col), whose kernel gradient is a matmul too
     cols = jnp.concatenate([xp[:, i:i + zh, j:j + zw] for i in range(mh) for j in range(mw)], -1)
     z = jnp.einsum("nhwk,ko->nhwo", cols, k.reshape(mh * mw * ci, s * s * co))
     y = z.reshape(n, zh, zw, s, s, co).transpose(0, 1, 3, 2, 4, 5).reshape(n, zh * s, zw * s, co)

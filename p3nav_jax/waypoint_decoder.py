@@ -79,7 +79,7 @@ def waypoint_decoder(params: Params, bev: jax.Array, obj: jax.Array, mapf: jax.A
     check_bev(mapf, cfg, "map features")
     if obj.ndim != 3 or obj.shape[0] != bev.shape[0] or obj.shape[2] != cfg.d_model:
         raise ValueError(f"object features must be (B, N_o, {cfg.d_model}), got {obj.shape}")
-    b, s, c = bev.shape[0], cfg.bev_size, cfg.d_model
+    b = bev.shape[0]
     refs = grid_refs(cfg, b)
     pos = params["pos"]
     x = jnp.broadcast_to(params["query"], bev.shape)
@@ -97,10 +97,18 @@ def waypoint_decoder(params: Params, bev: jax.Array, obj: jax.Array, mapf: jax.A
         return residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), k[3], cfg, train)
     x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[4 * i:4 * i + 4]) for i in range(cfg.waypoint_layers)],
                     x)
-    y = x.reshape(b, s, s, c)
+    return x, heatmap_head(params, x, cfg)
+
+
+def heatmap_head(params: Params, w: jax.Array, cfg: ModelConfig, conv_t=conv_transpose2d) -> jax.Array:
+    """W (B, S*S, C) -> heatmap (B, S*U, S*U): the transposed convolutions (params['up']) and the per-pixel MLP
+    (params['head']). conv_t: the transposed convolution (`bench upsample` passes its `lax.conv_transpose`
+    baseline)."""
+    s = cfg.bev_size
+    y = w.reshape(w.shape[0], s, s, w.shape[-1])
     for i in range(upsample_layers(cfg)):
-        y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], conv_transpose2d(params["up"][f"t{i}"], y, stride=2)))
-    return x, mlp(params["head"], y)[..., 0]
+        y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], conv_t(params["up"][f"t{i}"], y, 2)))
+    return mlp(params["head"], y)[..., 0]
 
 
 # ------------------------------------------------------------------------------------- target, loss
