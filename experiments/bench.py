@@ -19,6 +19,13 @@ upsample  the waypoint heatmap head (transposed convolutions + MLP), forward and
 
     python -m experiments.bench upsample [--config paper] [--batch 12] [--out bench_upsample.json]
 
+perception  one forward and one forward + backward of the perception trunk's weighted intermediate losses
+      (`perception.perceive_and_predict` + `intermediate_losses`) on random panoramas and targets of a config's
+      shapes, with every decoder on (the baseline) and with each decoder switched off in turn, then all four off
+      (backbone + LSS + BEV encoder): where a step's time goes, as the difference to the baseline.
+
+    python -m experiments.bench perception [--config paper] [--batch 12] [--out bench_perception.json]
+
 Other benchmarks (model, train) register themselves in SUBCOMMANDS with (add_arguments, run).
 """
 from __future__ import annotations
@@ -26,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from typing import Callable
@@ -57,11 +65,15 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
-def _write_out(out: dict, path: str | None):
+def _write_out(out: dict, path: str | None, announce: bool = True):
+    """JSON to path, atomically (a reader, or a run cut short, never sees half a file)."""
     if path:
-        with open(path, "w") as f:
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as f:
             json.dump(out, f, indent=2)
-        print(f"wrote {path}")
+        os.replace(tmp, path)
+        if announce:
+            print(f"wrote {path}")
 
 
 # ----------------------------------------------------------------------------------------- env
@@ -334,6 +346,81 @@ def _run_upsample(args) -> dict:
 
 
 register("upsample", _upsample_arguments, _run_upsample)
+
+
+# -------------------------------------------------------------------------------------- perception
+PERCEPTION_VARIANTS = {"full": (), "trunk_only": ("object", "map", "waypoint", "scene"), "no_waypoint": ("waypoint",),
+                       "no_map": ("map",), "no_object": ("object",), "no_scene": ("scene",)}
+
+
+def _perception_arguments(p: argparse.ArgumentParser):
+    p.add_argument("--config", default="tiny", help="config preset (model, and the env's panorama size)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--batch", type=int, default=12, help="panoramas (the paper's pretraining batch is 12)")
+    p.add_argument("--variants", default=",".join(PERCEPTION_VARIANTS),
+                   help=f"comma-separated, from {', '.join(PERCEPTION_VARIANTS)} (full is always run: the baseline)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="bench_perception.json")
+
+
+def perception_inputs(cfg, batch: int, seed: int = 0):
+    """Random (Observation, Targets) of cfg's shapes: panoramas (B, K, H, W, 3) / (B, K, H, W) from cfg.env.render,
+    Ng = cfg.env.scene.max_objects object targets and Pg = cfg.model.num_waypoints waypoint targets, each with
+    its first half valid (the kernels' shapes, not their values, set the time)."""
+    from p3nav_jax import perception as P
+    from p3nav_jax.waypoint_decoder import heatmap_target
+
+    m, r = cfg.model, cfg.env.render
+    rng = np.random.default_rng(seed)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    ng, pg = cfg.env.scene.max_objects, m.num_waypoints
+    first_half = lambda n: jnp.broadcast_to(jnp.arange(n) < max(n // 2, 1), (batch, n))
+    wp, wm = f32(rng.uniform(-3, 3, (batch, pg, 2))), first_half(pg)
+    obs = P.Observation(rgb=f32(rng.uniform(size=(batch, r.num_views, r.height, r.width, 3))),
+                        depth=f32(rng.uniform(0.3, r.max_depth, (batch, r.num_views, r.height, r.width))))
+    tg = P.Targets(obj_cls=jnp.asarray(rng.integers(0, m.num_object_classes, (batch, ng))),
+                   obj_box=f32(rng.uniform(0.2, 2, (batch, ng, 7))), obj_mask=first_half(ng),
+                   map_latent=f32(rng.normal(size=(batch, m.map_latent_dim))), wp_heatmap=heatmap_target(wp, wm, m),
+                   wp_pos=wp, wp_mask=wm, future_latent=f32(rng.normal(size=(batch, pg, m.map_latent_dim))))
+    return obs, tg
+
+
+def _run_perception(args) -> dict:
+    """Forward and forward + backward of the intermediate losses per variant (PERCEPTION_VARIANTS: decoders
+    switched off through the model's use_*_decoder flags, parameters unchanged), each compiled once and timed;
+    'full' is the baseline of the same run and every row reports its time saved against it."""
+    from experiments.configs import get_config
+    from p3nav_jax import perception as P
+
+    cfg = get_config(args.config, args.set)
+    names = ["full"] + [v for v in args.variants.split(",") if v and v != "full"]
+    unknown = [v for v in names if v not in PERCEPTION_VARIANTS]
+    if unknown:
+        raise ValueError(f"--variants: unknown {unknown}; expected names from {list(PERCEPTION_VARIANTS)}")
+    params = jax.jit(lambda k: P.perception_init(k, cfg.model))(jax.random.key(0))
+    obs, tg = perception_inputs(cfg, args.batch)
+
+    out = dict(benchmark="perception", device=_device(), config=args.config, overrides=args.set, batch=args.batch,
+               panorama=list(obs.rgb.shape[1:]), results={})
+    print(f"{'variant':>12} | {'fwd ms':>9} {'fwd+bwd ms':>10} {'saved ms':>9} {'XLA s (f, f+b)':>15}")
+    for name in names:
+        mcfg = dataclasses.replace(cfg.model, **{f"use_{d}_decoder": False for d in PERCEPTION_VARIANTS[name]})
+        loss = lambda p, o, t, c=mcfg: P.intermediate_losses(P.perceive_and_predict(p, o, c), t, c)["total"]
+        r_f, l_f = _compile_and_time(loss, (params, obs, tg), args.repeats)
+        r_g, (l_g, _) = _compile_and_time(jax.value_and_grad(loss), (params, obs, tg), args.repeats)
+        if not (np.isfinite(float(l_f)) and np.isfinite(float(l_g))):
+            raise AssertionError(f"{name}: non-finite loss {float(l_f)}, {float(l_g)}")
+        base = out["results"]["full"]["forward_backward"]["call_s"] if out["results"] else r_g["call_s"]
+        r = out["results"][name] = {"off": list(PERCEPTION_VARIANTS[name]), "loss": float(l_f), "forward": r_f,
+                                    "forward_backward": r_g, "fwd_bwd_saved_s": base - r_g["call_s"]}
+        print(f"{name:>12} | {1e3 * r_f['call_s']:>9.1f} {1e3 * r_g['call_s']:>10.1f} {1e3 * r['fwd_bwd_saved_s']:>9.1f} "
+              f"{r_f['xla_compile_s']:>7.1f} {r_g['xla_compile_s']:>7.1f}", flush=True)
+        _write_out(out, args.out, announce=False)      # after every row: a run cut short keeps what it measured
+    print(f"wrote {args.out}")
+    return out
+
+
+register("perception", _perception_arguments, _run_perception)
 
 
 # ---------------------------------------------------------------------------------------- main

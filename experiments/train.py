@@ -6,7 +6,8 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
 - run directory (default runs/NAME): config.json (the full config), run.json (code version from git, command,
   devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.npz (atomic, the last
   `train.keep_checkpoints` kept), pretrained/ (the last pretraining checkpoint), loss_curves.png,
-  summary.json (timings: iterations/s and agent planning steps/s per phase) and eval.md;
+  summary.json (timings: iterations/s and agent planning steps/s per phase; a resumed run's also keeps the
+  earlier processes' under 'earlier') and eval.md;
 - iterations are counted globally: pretraining 0 .. P-1, fine-tuning P .. P+F-1; a checkpoint named N holds the
   state after N iterations (params, AdamW state, PRNG key, phase), written every `train.ckpt_every` iterations,
   at the end of pretraining and at the end; a phase cut short by its wall-clock budget (`train.pretrain_seconds`,
@@ -34,6 +35,7 @@ import math
 import os
 import platform
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -48,7 +50,7 @@ from . import parallel
 from .configs import ConfigError, get_config, to_dict
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
-__all__ = ["NonFiniteLoss", "run_training", "main", "RESUME_COMPARE", "finetune_key"]
+__all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key"]
 
 # config fields that must match for --resume (the rest, e.g. logging or iteration counts, may change)
 RESUME_COMPARE = ("seed", "model", "optim", "env", "data", "train.family", "train.pretrain_batch",
@@ -183,6 +185,22 @@ def _write_pictures(cfg, prep, records: dict, out: Path, log) -> None:
     log("pictures: " + ", ".join(str(png) for png, _ in written))
 
 
+def with_earlier(summary: dict, path: Path, *, resumed: bool, log=print) -> dict:
+    """A resumed run's summary keeps those of the processes before it (their compile and phase timings, which
+    this process did not see) under 'earlier', oldest first; a fresh run's is left as it is. An unreadable
+    earlier summary is reported and dropped rather than stopping a finished run."""
+    if not resumed or not path.is_file():
+        return summary
+    try:
+        prev = json.loads(path.read_text())
+        if not isinstance(prev, dict):
+            raise ValueError(f"expected a JSON object, got {type(prev).__name__}")
+    except ValueError as e:
+        log(f"warning: the earlier {path} is not readable ({e}); its timings are not kept")
+        return summary
+    return {**summary, "earlier": list(prev.pop("earlier", [])) + [prev]}
+
+
 def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | None = None, progress: bool = True,
                  log=print) -> str | None:
     """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
@@ -315,6 +333,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
         fin_future = pool.submit(compile_timed, *fin_args(fin_spec))
     if tcfg.compile_ahead and evaluate and main_proc:
         eval_future = pool.submit(_warm_up_eval, cfg)
+    stopped = True
     try:
         if phase == "pretrain" and step < P:
             t0 = time.perf_counter()
@@ -346,8 +365,10 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             bar.restart_clock()
             timings["finetune"] = run_phase("finetune", step, P + F, fin_c, lambda it: (), tcfg.finetune_seconds)
             step = P + F
+        stopped = False
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        # a stopped run (non-finite loss, interrupt) does not wait for a background compile it will never use
+        pool.shutdown(wait=not stopped, cancel_futures=True)
         bar.close()
         jsonl.close()
     final_path = latest_checkpoint(ckdir)
@@ -360,6 +381,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                "last": {ph: next((r for r in reversed(records) if r.get("phase") == ph and "event" not in r), None)
                         for ph in ("pretrain", "finetune")}}
     if main_proc:
+        summary = with_earlier(summary, out / "summary.json", resumed=latest is not None, log=log)
         _write_json(out / "summary.json", summary)
     for ph in ("pretrain", "finetune"):
         if ph in timings:
@@ -396,6 +418,17 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _exit_now(code: int) -> int:
+    """Exit with `code` at once when a background compile is still running: the interpreter would otherwise join
+    its worker thread at exit (minutes of XLA work for a program that will never run). Everything the run writes
+    is closed or atomically written by then; only stdio needs flushing."""
+    if threading.active_count() > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -404,7 +437,7 @@ def main(argv=None) -> int:
                      progress=not args.quiet)
     except NonFiniteLoss as e:
         print(f"error: {e}", file=sys.stderr)
-        return 3
+        return _exit_now(3)
     except (ConfigError, FileExistsError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

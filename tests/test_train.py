@@ -465,3 +465,21 @@ def test_cli_config_errors_exit_2_without_touching_disk(tmp_path, capsys):
     assert "eval.train_baselines: ['oracle']" in capsys.readouterr().err
     assert main(["--config", "no_such_preset", "--out", str(out)]) == 2
     assert not out.exists()
+
+
+def test_resumed_summary_keeps_the_earlier_processes_timings(tmp_path):
+    from experiments.train import with_earlier
+    path = tmp_path / "summary.json"
+    first = {"iterations": 3, "timings": {"pretrain_compile_s": 210.0}}
+    assert with_earlier(first, path, resumed=True) == first                    # nothing earlier on disk
+    path.write_text(json.dumps(first))
+    assert with_earlier({"iterations": 5}, path, resumed=False) == {"iterations": 5}   # a fresh run starts over
+    second = with_earlier({"iterations": 5, "timings": {"eval_s": 9.0}}, path, resumed=True)
+    assert second == {"iterations": 5, "timings": {"eval_s": 9.0}, "earlier": [first]}
+    path.write_text(json.dumps(second))
+    third = with_earlier({"iterations": 6}, path, resumed=True)
+    assert third["earlier"] == [first, {"iterations": 5, "timings": {"eval_s": 9.0}}]   # oldest first, flat
+    path.write_text("{not json")
+    warnings = []
+    assert with_earlier({"iterations": 7}, path, resumed=True, log=warnings.append) == {"iterations": 7}
+    assert "not readable" in warnings[0] and str(path) in warnings[0]
