@@ -15,7 +15,7 @@ optim one AdamW update over a config's whole parameter tree, per leaf (the proje
     python -m experiments.bench optim [--config paper] [--out bench_optim.json]
 
 upsample  the waypoint heatmap head (transposed convolutions + MLP), forward and forward + backward, with the
-      project's sub-pixel `conv_transpose2d` against the same head through `lax.conv_transpose`.
+      project's sub-pixel `conv_transpose2d` against the same head through `lax.conv_transpose` (conv_impl=lax).
 
     python -m experiments.bench upsample [--config paper] [--batch 12] [--out bench_upsample.json]
 
@@ -24,7 +24,10 @@ perception  one forward and one forward + backward of the perception trunk's wei
       shapes, with every decoder on (the baseline) and with each decoder switched off in turn, then all four off
       (backbone + LSS + BEV encoder): where a step's time goes, as the difference to the baseline.
 
-    python -m experiments.bench perception [--config paper] [--batch 12] [--out bench_perception.json]
+      --conv-impls im2col,lax runs every variant with both convolution implementations (model.conv_impl);
+      --context scan (default) evaluates inside a one-step lax.scan with rematerialisation, as the training steps do.
+
+    python -m experiments.bench perception [--config paper] [--batch 12] [--conv-impls im2col,lax]
 
 Other benchmarks (model, train) register themselves in SUBCOMMANDS with (add_arguments, run).
 """
@@ -297,21 +300,13 @@ def _upsample_arguments(p: argparse.ArgumentParser):
     p.add_argument("--out", default="bench_upsample.json")
 
 
-def lax_conv_transpose2d(params, x, stride: int = 2, padding: str = "SAME"):
-    """`layers.conv_transpose2d` through `jax.lax.conv_transpose` (its former implementation): the baseline of
-    `bench upsample`. The kernel is flipped because lax correlates the dilated input with the kernel as given."""
-    from p3nav_jax.layers import _DIMS
-    return jax.lax.conv_transpose(x, params["w"][::-1, ::-1], (stride, stride), padding,
-                                  dimension_numbers=_DIMS) + params["b"]
-
-
 def _run_upsample(args) -> dict:
     """Forward and forward + backward of the waypoint decoder's heatmap head (`waypoint_decoder.heatmap_head`:
-    log2(U) transposed convolutions, layer norm, ReLU, per-pixel MLP) with `layers.conv_transpose2d` (sub-pixel form)
-    against the same head through `lax.conv_transpose`, in one run; outputs and gradients are checked to agree."""
+    log2(U) transposed convolutions, layer norm, ReLU, per-pixel MLP) with `model.conv_impl=im2col` (the sub-pixel
+    form) against the same head through `lax.conv_transpose` (`conv_impl=lax`), in one run; outputs and gradients
+    are checked to agree."""
     from experiments.configs import get_config
     from p3nav_jax import waypoint_decoder as wd
-    from p3nav_jax.layers import conv_transpose2d
 
     mcfg = get_config(args.config, args.set).model
     s, c = mcfg.bev_size, mcfg.d_model
@@ -320,8 +315,8 @@ def _run_upsample(args) -> dict:
     x = jax.random.normal(jax.random.key(1), (args.batch, s * s, c), jnp.float32)
 
     rows, outs = {}, {}
-    for name, convt in (("sub_pixel", conv_transpose2d), ("lax_conv_transpose", lax_conv_transpose2d)):
-        fwd = lambda p, y, ct=convt: wd.heatmap_head(p, y, mcfg, conv_t=ct)
+    for name, impl in (("sub_pixel", "im2col"), ("lax_conv_transpose", "lax")):
+        fwd = lambda p, y, m=dataclasses.replace(mcfg, conv_impl=impl): wd.heatmap_head(p, y, m)
         grad = jax.grad(lambda p, y, f=fwd: jnp.sum(jnp.sin(f(p, y))), (0, 1))
         r_f, o_f = _compile_and_time(fwd, (params, x), args.repeats)
         r_g, o_g = _compile_and_time(grad, (params, x), args.repeats)
@@ -359,6 +354,11 @@ def _perception_arguments(p: argparse.ArgumentParser):
     p.add_argument("--batch", type=int, default=12, help="panoramas (the paper's pretraining batch is 12)")
     p.add_argument("--variants", default=",".join(PERCEPTION_VARIANTS),
                    help=f"comma-separated, from {', '.join(PERCEPTION_VARIANTS)} (full is always run: the baseline)")
+    p.add_argument("--conv-impls", default="im2col",
+                   help="comma-separated model.conv_impl values, each run with every variant")
+    p.add_argument("--context", choices=("scan", "plain"), default="scan",
+                   help="scan: inside a one-step lax.scan with rematerialisation, as the training steps run it "
+                        "(XLA compiles loop bodies differently); plain: a bare jit")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="bench_perception.json")
 
@@ -386,36 +386,53 @@ def perception_inputs(cfg, batch: int, seed: int = 0):
 
 
 def _run_perception(args) -> dict:
-    """Forward and forward + backward of the intermediate losses per variant (PERCEPTION_VARIANTS: decoders
-    switched off through the model's use_*_decoder flags, parameters unchanged), each compiled once and timed;
-    'full' is the baseline of the same run and every row reports its time saved against it."""
+    """Forward and forward + backward of the intermediate losses per convolution impl and variant
+    (PERCEPTION_VARIANTS: decoders switched off through the model's use_*_decoder flags, parameters unchanged),
+    each compiled once and timed; each impl's 'full' is the baseline of the same run, and every row reports its
+    time saved against it."""
     from experiments.configs import get_config
     from p3nav_jax import perception as P
+    from p3nav_jax.layers import CONV_IMPLS
 
     cfg = get_config(args.config, args.set)
     names = ["full"] + [v for v in args.variants.split(",") if v and v != "full"]
-    unknown = [v for v in names if v not in PERCEPTION_VARIANTS]
-    if unknown:
-        raise ValueError(f"--variants: unknown {unknown}; expected names from {list(PERCEPTION_VARIANTS)}")
+    impls = [i for i in args.conv_impls.split(",") if i]
+    unknown = [v for v in names if v not in PERCEPTION_VARIANTS] + [i for i in impls if i not in CONV_IMPLS]
+    if unknown or not impls:
+        raise ValueError(f"--variants / --conv-impls: unknown {unknown or impls}; expected names from "
+                         f"{list(PERCEPTION_VARIANTS)} and impls from {list(CONV_IMPLS)}")
     params = jax.jit(lambda k: P.perception_init(k, cfg.model))(jax.random.key(0))
     obs, tg = perception_inputs(cfg, args.batch)
 
+    def in_context(loss):
+        if args.context == "plain":
+            return loss
+        body = jax.checkpoint(lambda c, xs, p: (c + loss(p, *xs), None))
+        return lambda p, o, t: jax.lax.scan(lambda c, xs: body(c, xs, p), jnp.zeros(()),
+                                            jax.tree.map(lambda a: a[None], (o, t)))[0]
+
     out = dict(benchmark="perception", device=_device(), config=args.config, overrides=args.set, batch=args.batch,
-               panorama=list(obs.rgb.shape[1:]), results={})
-    print(f"{'variant':>12} | {'fwd ms':>9} {'fwd+bwd ms':>10} {'saved ms':>9} {'XLA s (f, f+b)':>15}")
-    for name in names:
-        mcfg = dataclasses.replace(cfg.model, **{f"use_{d}_decoder": False for d in PERCEPTION_VARIANTS[name]})
-        loss = lambda p, o, t, c=mcfg: P.intermediate_losses(P.perceive_and_predict(p, o, c), t, c)["total"]
-        r_f, l_f = _compile_and_time(loss, (params, obs, tg), args.repeats)
-        r_g, (l_g, _) = _compile_and_time(jax.value_and_grad(loss), (params, obs, tg), args.repeats)
-        if not (np.isfinite(float(l_f)) and np.isfinite(float(l_g))):
-            raise AssertionError(f"{name}: non-finite loss {float(l_f)}, {float(l_g)}")
-        base = out["results"]["full"]["forward_backward"]["call_s"] if out["results"] else r_g["call_s"]
-        r = out["results"][name] = {"off": list(PERCEPTION_VARIANTS[name]), "loss": float(l_f), "forward": r_f,
-                                    "forward_backward": r_g, "fwd_bwd_saved_s": base - r_g["call_s"]}
-        print(f"{name:>12} | {1e3 * r_f['call_s']:>9.1f} {1e3 * r_g['call_s']:>10.1f} {1e3 * r['fwd_bwd_saved_s']:>9.1f} "
-              f"{r_f['xla_compile_s']:>7.1f} {r_g['xla_compile_s']:>7.1f}", flush=True)
-        _write_out(out, args.out, announce=False)      # after every row: a run cut short keeps what it measured
+               context=args.context, panorama=list(obs.rgb.shape[1:]), results={})
+    print(f"{'variant':>19} | {'fwd ms':>9} {'fwd+bwd ms':>10} {'saved ms':>9} {'XLA s (f, f+b)':>15}")
+    for impl in impls:
+        for name in names:
+            off = {f"use_{d}_decoder": False for d in PERCEPTION_VARIANTS[name]}
+            mcfg = dataclasses.replace(cfg.model, conv_impl=impl, **off)
+            loss = in_context(lambda p, o, t, c=mcfg: P.intermediate_losses(P.perceive_and_predict(p, o, c), t,
+                                                                             c)["total"])
+            r_f, l_f = _compile_and_time(loss, (params, obs, tg), args.repeats)
+            r_g, (l_g, _) = _compile_and_time(jax.value_and_grad(loss), (params, obs, tg), args.repeats)
+            if not (np.isfinite(float(l_f)) and np.isfinite(float(l_g))):
+                raise AssertionError(f"{name} ({impl}): non-finite loss {float(l_f)}, {float(l_g)}")
+            label = lambda n: n if len(impls) == 1 else f"{n}@{impl}"
+            key = label(name)
+            base = out["results"][label("full")]["forward_backward"]["call_s"] if name != "full" else r_g["call_s"]
+            r = out["results"][key] = {"conv_impl": impl, "off": list(PERCEPTION_VARIANTS[name]), "loss": float(l_f),
+                                       "forward": r_f, "forward_backward": r_g, "fwd_bwd_saved_s": base - r_g["call_s"]}
+            print(f"{key:>19} | {1e3 * r_f['call_s']:>9.1f} {1e3 * r_g['call_s']:>10.1f} "
+                  f"{1e3 * r['fwd_bwd_saved_s']:>9.1f} {r_f['xla_compile_s']:>7.1f} {r_g['xla_compile_s']:>7.1f}",
+                  flush=True)
+            _write_out(out, args.out, announce=False)      # after every row: a run cut short keeps what it measured
     print(f"wrote {args.out}")
     return out
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # GPU benchmarks that explain the `paper` pretraining step's time, for a lent machine (`device` tool, <= 600 s a
-# call; carry .whl as for paper_gpu_run.sh): the perception trunk's forward + backward with each decoder switched
-# off (`bench perception`), the heatmap head's transposed convolutions (`bench upsample`), and the environment's
+# call; carry .whl as for paper_gpu_run.sh): the perception trunk's forward + backward inside a one-step scan, with
+# both convolution implementations (model.conv_impl im2col / lax) and decoders switched off (`bench perception`;
+# VARIANTS picks which), the heatmap head's transposed convolutions (`bench upsample`), and the environment's
 # physics and panoramic rendering at the pretraining batch (`bench env`). Each benchmark writes its JSON to $OUT
 # and is cut at its share of LIMIT, so one that overruns costs only its own figures.
 #   LIMIT (s, default 540); NO_INSTALL (unset) to try it on a CPU; CONFIG (paper).
@@ -27,8 +28,8 @@ bench() {  # share-of-LIMIT (percent), name, args...
   timeout "$budget" python3 -m experiments.bench "$name" --config "$CONFIG" --out "$OUT/bench_$name.json" "$@" 2>&1 \
     | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/bench_$name.log"
 }
-bench 55 perception --batch 12
-bench 15 upsample --batch 12
+bench 60 perception --batch 12 --conv-impls im2col,lax --variants ${VARIANTS:-full,trunk_only,no_waypoint}
+bench 10 upsample --batch 12
 bench 30 env --batch 12,1024 --houses 2 --actions 10 --repeats 2 --ref-max-rays 0 --loop-max-batch 0 \
   --set env.agent.solver_iterations=2
 echo "script done at $(( $(date +%s) - T0 )) s"

@@ -61,8 +61,8 @@ def backbone(params: Params, rgb: jax.Array, depth: jax.Array, cfg: ModelConfig)
     for st in range(len(cfg.backbone_widths)):
         stage = params[f"s{st}"]
         for blk in range(cfg.backbone_blocks):
-            x = conv2d(stage[f"c{blk}"], x, stride=2 if blk == 0 else 1)
+            x = conv2d(stage[f"c{blk}"], x, stride=2 if blk == 0 else 1, impl=cfg.conv_impl)
             x = jax.nn.relu(layer_norm(stage[f"n{blk}"], x))
-    y = conv2d(params["head"], x)
+    y = conv2d(params["head"], x, impl=cfg.conv_impl)
     y = y.reshape(b, k, *y.shape[1:])
     return y[..., :cfg.d_model], y[..., cfg.d_model:]

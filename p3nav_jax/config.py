@@ -23,6 +23,9 @@ class ModelConfig:
     # View backbone: one stride-2 stage per width (feature stride 2 ** len), `backbone_blocks` 3x3 convs each
     backbone_widths: tuple[int, ...] = (64, 128, 256)
     backbone_blocks: int = 2
+    # How convolutions compute (p3nav_jax.layers.CONV_IMPLS; the same function, different speed): im2col matmuls,
+    # or XLA's convolution ops (slow kernel gradients on the CPU, see layers.py)
+    conv_impl: Literal["im2col", "lax"] = "im2col"
     # LSS depth bins: uniform over [depth_min, depth_max) metres. Frustum points sit at bin centres; keep those
     # off the BEV cell edges (odd multiples of bev_cell / 2), as 0.125 + 0.25 k here and 0.1875 + 0.375 k in tiny.
     depth_bins: int = 32

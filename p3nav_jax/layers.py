@@ -101,6 +101,33 @@ def dropout(key, x: jax.Array, rate: float, deterministic: bool) -> jax.Array:
 
 # ---------------------------------------------------------------------------------------- convolution
 _DIMS = ("NHWC", "HWIO", "NHWC")
+# How the convolutions compute (model.conv_impl): "im2col" = shifted slices and one matmul, "lax" = XLA's
+# convolution ops. Same function (float64-identical values and gradients, tested); they differ in speed. Why im2col
+# is the default: XLA's CPU backend computes the KERNEL gradient of a convolution at about 1 GFLOP/s, and inside a
+# `lax.scan` body (every training step scans its planning steps) slower still: the `paper` backbone's forward +
+# backward at batch 12 takes 2.2 s on its own but 133 s inside a one-step scan, against 1.3 s as im2col matmuls
+# (2-core CPU), and those kernel gradients were 84 of the 140 s of a one-step `paper` pretraining iteration.
+# On a GPU (cuDNN) the lax ops may be the faster; `python -m experiments.bench perception --conv-impls
+# im2col,lax` measures both.
+CONV_IMPLS = ("im2col", "lax")
+
+
+def _check_conv(impl: str, padding: str):
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"convolution impl must be one of {CONV_IMPLS}, got {impl!r}")
+    if padding not in ("SAME", "VALID"):
+        raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
+
+
+def _correlate(xp: jax.Array, w: jax.Array, out_hw: tuple[int, int], stride: int) -> jax.Array:
+    """Cross-correlation of an already padded xp (N, Hp, Wp, Ci) with w (kh, kw, Ci, Co) at `stride`, output
+    (N, oh, ow, Co): kh*kw strided slices concatenated on channels and one matmul (im2col), so both gradients
+    are matmuls too."""
+    kh, kw, ci, co = w.shape
+    (oh, ow), s = out_hw, stride
+    cols = jnp.concatenate([xp[:, i:i + (oh - 1) * s + 1:s, j:j + (ow - 1) * s + 1:s]
+                            for i in range(kh) for j in range(kw)], -1)
+    return jnp.einsum("nhwk,ko->nhwo", cols, w.reshape(kh * kw * ci, co))
 
 
 def conv2d_init(key, kh: int, kw: int, c_in: int, c_out: int, *, init: str = "lecun", gain: float = 1.0) -> Params:
@@ -109,10 +136,24 @@ def conv2d_init(key, kh: int, kw: int, c_in: int, c_out: int, *, init: str = "le
     return {"w": _kernel(key, (kh, kw, c_in, c_out), fan_in, fan_out, init, gain), "b": jnp.zeros((c_out,))}
 
 
-def conv2d(params: Params, x: jax.Array, stride: int = 1, padding: str = "SAME") -> jax.Array:
-    """(N, H, W, C_in) -> (N, H', W', C_out); H' = ceil(H / stride) with SAME padding."""
-    y = jax.lax.conv_general_dilated(x, params["w"], (stride, stride), padding, dimension_numbers=_DIMS)
-    return y + params["b"]
+def conv2d(params: Params, x: jax.Array, stride: int = 1, padding: str = "SAME", impl: str = "im2col") -> jax.Array:
+    """(N, H, W, C_in) -> (N, H', W', C_out): cross-correlation, H' = ceil(H / stride) with SAME padding (XLA's:
+    total max((H' - 1) * stride + kh - H, 0), the smaller half first), (H - kh) // stride + 1 with VALID.
+    impl: see CONV_IMPLS."""
+    _check_conv(impl, padding)
+    w = params["w"]
+    if impl == "lax":
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=_DIMS) + params["b"]
+    (kh, kw), (h, wd) = w.shape[:2], x.shape[1:3]
+    if padding == "SAME":
+        oh, ow = -(-h // stride), -(-wd // stride)
+        ph, pw = max((oh - 1) * stride + kh - h, 0), max((ow - 1) * stride + kw - wd, 0)
+        x = jnp.pad(x, ((0, 0), (ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)))
+    else:
+        oh, ow = (h - kh) // stride + 1, (wd - kw) // stride + 1
+        if oh < 1 or ow < 1:
+            raise ValueError(f"VALID convolution: kernel ({kh}, {kw}) larger than the input ({h}, {wd})")
+    return _correlate(x, w, (oh, ow), stride) + params["b"]
 
 
 def conv_transpose2d_init(key, kh: int, kw: int, c_in: int, c_out: int, *, init: str = "lecun") -> Params:
@@ -120,25 +161,26 @@ def conv_transpose2d_init(key, kh: int, kw: int, c_in: int, c_out: int, *, init:
     return conv2d_init(key, kh, kw, c_in, c_out, init=init)
 
 
-def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str = "SAME") -> jax.Array:
+def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str = "SAME",
+                     impl: str = "im2col") -> jax.Array:
     """(N, H, W, C_in) -> (N, H*stride, W*stride, C_out) with SAME padding (upsampling).
 
     Scatter form, per spatial axis: y[i*s + a - c] += x[i] @ w[a], outputs outside the result dropped,
     with c = max(k - s, 0) // 2 for SAME (the adjoint of `conv2d(., stride=s, padding="SAME")` with
     kernel w.transpose(0, 1, 3, 2)); VALID keeps everything (c = 0, size H*s + max(k - s, 0)).
 
-    Computed in sub-pixel form: with a = s*q + r (the kernel zero-padded to m = ceil(k / s) taps per phase r),
+    impl "lax": `lax.conv_transpose` (which correlates the dilated input with the kernel as given, hence the flip).
+    impl "im2col": sub-pixel form. With a = s*q + r (the kernel zero-padded to m = ceil(k / s) taps per phase r),
     the uncropped output row j*s + r is sum_q x[j - q] @ w[s*q + r], so ONE stride-1 correlation of the input
     (padded by m - 1) with the phase-regrouped, flipped kernel yields all s*s phases as channels, and a
-    depth-to-space interleaves them. The correlation is written as m*m shifted slices and one matmul (im2col).
-    Why not a lax convolution: XLA's CPU backend computes the kernel gradient of `lax.conv_transpose` (and of
-    the same correlation through `lax.conv_general_dilated`) at about 1 GFLOP/s, some 90x the forward pass's time
-    (the `paper` waypoint heatmap head: 4.3 s of a 9.3 s perception forward + backward at batch 12); with the
-    matmul both gradients are matmuls (`python -m experiments.bench upsample`).
+    depth-to-space interleaves them; the correlation is `_correlate` (the `paper` waypoint heatmap head: forward +
+    backward 0.2 s against 4.3 s through lax on the CPU, `python -m experiments.bench upsample`).
     """
-    if padding not in ("SAME", "VALID"):
-        raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
+    _check_conv(impl, padding)
     w = params["w"]
+    if impl == "lax":
+        return jax.lax.conv_transpose(x, w[::-1, ::-1], (stride, stride), padding,
+                                      dimension_numbers=_DIMS) + params["b"]
     kh, kw, ci, co = w.shape
     s = stride
     mh, mw = -(-kh // s), -(-kw // s)
@@ -148,8 +190,7 @@ def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str
     n, h, wd = x.shape[:3]
     zh, zw = h + mh - 1, wd + mw - 1
     xp = jnp.pad(x, ((0, 0), (mh - 1, mh - 1), (mw - 1, mw - 1), (0, 0)))
-    cols = jnp.concatenate([xp[:, i:i + zh, j:j + zw] for i in range(mh) for j in range(mw)], -1)
-    z = jnp.einsum("nhwk,ko->nhwo", cols, k.reshape(mh * mw * ci, s * s * co))
+    z = _correlate(xp, k, (zh, zw), 1)
     y = z.reshape(n, zh, zw, s, s, co).transpose(0, 1, 3, 2, 4, 5).reshape(n, zh * s, zw * s, co)
     if padding == "SAME":
         (ch, cw), (oh, ow) = (max(kh - s, 0) // 2, max(kw - s, 0) // 2), (h * s, wd * s)

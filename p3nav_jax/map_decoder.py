@@ -70,7 +70,7 @@ def map_decoder(params: Params, bev: jax.Array, cfg: ModelConfig, *, key=None,
     x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[3 * i:3 * i + 3]) for i in range(cfg.map_layers)], x)
     y = x.reshape(b, s, s, c)
     for i in range(cfg.map_down_convs):
-        y = jax.nn.relu(conv2d(params["down"][f"c{i}"], y, stride=2))
+        y = jax.nn.relu(conv2d(params["down"][f"c{i}"], y, stride=2, impl=cfg.conv_impl))
     return x, dense(params["latent"], y.reshape(b, -1))
 
 

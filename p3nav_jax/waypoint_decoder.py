@@ -100,14 +100,13 @@ def waypoint_decoder(params: Params, bev: jax.Array, obj: jax.Array, mapf: jax.A
     return x, heatmap_head(params, x, cfg)
 
 
-def heatmap_head(params: Params, w: jax.Array, cfg: ModelConfig, conv_t=conv_transpose2d) -> jax.Array:
-    """W (B, S*S, C) -> heatmap (B, S*U, S*U): the transposed convolutions (params['up']) and the per-pixel MLP
-    (params['head']). conv_t: the transposed convolution (`bench upsample` passes its `lax.conv_transpose`
-    baseline)."""
+def heatmap_head(params: Params, w: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """W (B, S*S, C) -> heatmap (B, S*U, S*U): the transposed convolutions (params['up'], cfg.conv_impl) and the
+    per-pixel MLP (params['head'])."""
     s = cfg.bev_size
     y = w.reshape(w.shape[0], s, s, w.shape[-1])
     for i in range(upsample_layers(cfg)):
-        y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], conv_t(params["up"][f"t{i}"], y, 2)))
+        y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], conv_transpose2d(params["up"][f"t{i}"], y, 2, impl=cfg.conv_impl)))
     return mlp(params["head"], y)[..., 0]
 
 

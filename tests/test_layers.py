@@ -259,19 +259,43 @@ def test_conv_transpose2d_matches_reference(h, w, kh, kw, ci, co, stride, seed):
     np.testing.assert_allclose(y, conv_transpose2d_ref(x, pn["w"], pn["b"], stride), rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("k,stride,padding", [(4, 2, "SAME"), (3, 2, "VALID"), (5, 3, "SAME"), (2, 1, "VALID")])
-def test_conv_transpose2d_gradients_match_lax_conv_transpose(k, stride, padding):
-    """The sub-pixel form against `lax.conv_transpose` (the baseline of `bench upsample`): values and both
-    gradients, in float64 (so the two are the same function, not merely close)."""
-    from experiments.bench import lax_conv_transpose2d
-    rng = np.random.default_rng(k + 7 * stride)
+def _impls_agree_in_float64(conv, kshape, xshape, stride, padding, seed):
+    """Values and both gradients of conv(..., impl='im2col') against impl='lax' (XLA's convolution ops, the
+    independent reference), in float64, so the two are the same function, not merely close."""
+    rng = np.random.default_rng(seed)
     with jax.enable_x64(True):
-        p = {"w": jnp.asarray(rng.normal(size=(k, k, 3, 2))), "b": jnp.asarray(rng.normal(size=2))}
-        x = jnp.asarray(rng.normal(size=(2, 3, 4, 3)))
-        outs = [jax.value_and_grad(lambda q, y: jnp.sum(jnp.sin(f(q, y, stride, padding))), (0, 1))(p, x)
-                for f in (L.conv_transpose2d, lax_conv_transpose2d)]
+        p = {"w": jnp.asarray(rng.normal(size=kshape)), "b": jnp.asarray(rng.normal(size=kshape[-1]))}
+        x = jnp.asarray(rng.normal(size=xshape))
+        outs = [jax.value_and_grad(lambda q, y, i=impl: jnp.sum(jnp.sin(conv(q, y, stride, padding, impl=i))),
+                                   (0, 1))(p, x) for impl in L.CONV_IMPLS]
+    assert outs[0][0].dtype == jnp.float64
     for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("k,stride,padding", [(4, 2, "SAME"), (3, 2, "VALID"), (5, 3, "SAME"), (2, 1, "VALID")])
+def test_conv_transpose2d_gradients_match_lax_conv_transpose(k, stride, padding):
+    """The sub-pixel form against `lax.conv_transpose` (the baseline of `bench upsample`)."""
+    _impls_agree_in_float64(L.conv_transpose2d, (k, k, 3, 2), (2, 3, 4, 3), stride, padding, k + 7 * stride)
+
+
+@pytest.mark.parametrize("kh,kw,stride,padding", [(3, 3, 2, "SAME"), (3, 3, 1, "SAME"), (1, 1, 1, "SAME"),
+                                                  (4, 2, 2, "SAME"), (3, 2, 3, "VALID"), (2, 3, 1, "VALID")])
+def test_conv2d_gradients_match_lax_conv(kh, kw, stride, padding):
+    """The im2col form against `lax.conv_general_dilated`: odd and even kernels (SAME pads the high side more),
+    strides 1-3, input sizes not divisible by the stride."""
+    _impls_agree_in_float64(L.conv2d, (kh, kw, 3, 2), (2, 7, 6, 3), stride, padding, kh + 5 * kw + 11 * stride)
+
+
+def test_conv_bad_impl_padding_and_size_raise():
+    p = {"w": jnp.zeros((3, 3, 1, 1)), "b": jnp.zeros(1)}
+    x = jnp.zeros((1, 4, 4, 1))
+    with pytest.raises(ValueError, match="impl must be one of"):
+        L.conv2d(p, x, impl="cudnn")
+    with pytest.raises(ValueError, match="padding must be"):
+        L.conv_transpose2d(p, x, padding="FULL")
+    with pytest.raises(ValueError, match="larger than the input"):
+        L.conv2d(p, jnp.zeros((1, 2, 5, 1)), padding="VALID")
 
 
 @pytest.mark.parametrize("k,stride", [(3, 2), (4, 2), (2, 2), (3, 1), (5, 3)])
