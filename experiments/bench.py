@@ -414,6 +414,7 @@ def _run_perception(args) -> dict:
     out = dict(benchmark="perception", device=_device(), config=args.config, overrides=args.set, batch=args.batch,
                context=args.context, panorama=list(obs.rgb.shape[1:]), results={})
     print(f"{'variant':>19} | {'fwd ms':>9} {'fwd+bwd ms':>10} {'saved ms':>9} {'XLA s (f, f+b)':>15}")
+    label = lambda name, impl: name if len(impls) == 1 else f"{name}@{impl}"
     for impl in impls:
         for name in names:
             off = {f"use_{d}_decoder": False for d in PERCEPTION_VARIANTS[name]}
@@ -424,11 +425,11 @@ def _run_perception(args) -> dict:
             r_g, (l_g, _) = _compile_and_time(jax.value_and_grad(loss), (params, obs, tg), args.repeats)
             if not (np.isfinite(float(l_f)) and np.isfinite(float(l_g))):
                 raise AssertionError(f"{name} ({impl}): non-finite loss {float(l_f)}, {float(l_g)}")
-            label = lambda n: n if len(impls) == 1 else f"{n}@{impl}"
-            key = label(name)
-            base = out["results"][label("full")]["forward_backward"]["call_s"] if name != "full" else r_g["call_s"]
+            key = label(name, impl)
+            base = r_g if name == "full" else out["results"][label("full", impl)]["forward_backward"]
             r = out["results"][key] = {"conv_impl": impl, "off": list(PERCEPTION_VARIANTS[name]), "loss": float(l_f),
-                                       "forward": r_f, "forward_backward": r_g, "fwd_bwd_saved_s": base - r_g["call_s"]}
+                                       "forward": r_f, "forward_backward": r_g,
+                                       "fwd_bwd_saved_s": base["call_s"] - r_g["call_s"]}
             print(f"{key:>19} | {1e3 * r_f['call_s']:>9.1f} {1e3 * r_g['call_s']:>10.1f} "
                   f"{1e3 * r['fwd_bwd_saved_s']:>9.1f} {r_f['xla_compile_s']:>7.1f} {r_g['xla_compile_s']:>7.1f}",
                   flush=True)

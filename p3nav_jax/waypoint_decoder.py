@@ -106,7 +106,8 @@ def heatmap_head(params: Params, w: jax.Array, cfg: ModelConfig) -> jax.Array:
     s = cfg.bev_size
     y = w.reshape(w.shape[0], s, s, w.shape[-1])
     for i in range(upsample_layers(cfg)):
-        y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], conv_transpose2d(params["up"][f"t{i}"], y, 2, impl=cfg.conv_impl)))
+        y = conv_transpose2d(params["up"][f"t{i}"], y, 2, impl=cfg.conv_impl)
+        y = jax.nn.relu(layer_norm(params["up"][f"n{i}"], y))
     return mlp(params["head"], y)[..., 0]
 
 
