@@ -17,6 +17,8 @@
 #          the copy to $OUT runs after it (keep LIMIT some 20 s under the call's timeout).
 #   CONFIG (paper), NO_INSTALL (unset): for trying the script on a CPU (CONFIG=tiny NO_INSTALL=1).
 #   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES (16, 2).
+#   BASELINES (default expert): comma-separated baselines evaluated beside the model (empty: the model only; each
+#          one is another batch of continuous MJX rollouts, latency bound on a GPU).
 #
 # Why these overrides (README "Running on a GPU" has the measurements behind them):
 # - 16 training houses (1,024 episodes) build in a fraction of the time of 72 and are more than a few minutes of
@@ -49,7 +51,7 @@ timeout "$REM" python3 -m experiments.train --config "$CONFIG" $D --out "$RUN" -
   --set env.mode=discrete --set env.agent.solver_iterations=2 \
   --set train.pretrain_iters=5000 --set train.perception_iters=50 --set train.pretrain_seconds="${PRETRAIN_S:-60}" \
   --set train.finetune_iters=2000 --set train.finetune_seconds="${FINETUNE_S:-40}" --set train.ckpt_every=100000 \
-  --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 --set eval.train_baselines=expert \
+  --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 --set eval.train_baselines="(${BASELINES-expert})" \
   --set eval.pictures=1 \
   2>&1 | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/train.log"
 # everything but the checkpoints (a paper checkpoint is 650 MB)
