@@ -321,11 +321,12 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
                 "agent_steps_per_s": agent_steps / t_run if t_run else 0.0,
                 "low_level_steps_per_s": low_steps / t_run if t_run else 0.0, "stopped_early": stopped_early}
 
-    # The fine-tuning step and the evaluation's program compile in two worker threads while the pretraining step
+    # The fine-tuning step and the evaluation's program compile in worker threads while the pretraining step
     # compiles and runs: XLA compiles outside the GIL, so on a multi-core host the later compiles cost no wall time
-    # (on the lent GPUs the compiles are most of a short run's time; one worker made the evaluation's wait for the
-    # fine-tuning's). The fine-tuning input is spelled as shapes, since its state does not exist yet.
-    pool = ThreadPoolExecutor(max_workers=2)
+    # (on the lent GPUs the compiles are most of a short run's time). Two workers, so the evaluation's compile does
+    # not queue behind the fine-tuning's, only with cores to spare: on 2 cores three concurrent compiles made
+    # `make train` 181 s instead of ~160 s. The fine-tuning input is spelled as shapes (its state does not exist yet).
+    pool = ThreadPoolExecutor(max_workers=2 if (os.cpu_count() or 1) > 2 else 1)
     fin_future = eval_future = None
     fin_args = lambda st: (fin_jit, (st, data, np.int32(P), poison_array(tcfg, "finetune")))
     if tcfg.compile_ahead and step < P + F and F > 0:
