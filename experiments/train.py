@@ -324,8 +324,9 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     # The fine-tuning step and the evaluation's program compile in worker threads while the pretraining step
     # compiles and runs: XLA compiles outside the GIL, so on a multi-core host the later compiles cost no wall time
     # (on the lent GPUs the compiles are most of a short run's time). Two workers, so the evaluation's compile does
-    # not queue behind the fine-tuning's, only with cores to spare: on 2 cores three concurrent compiles made
-    # `make train` 181 s instead of ~160 s. The fine-tuning input is spelled as shapes (its state does not exist yet).
+    # not queue behind the fine-tuning's, only with cores to spare (on the 2-core hosts of CI and `make train` a
+    # third concurrent compile has no core to run on). The fine-tuning input is spelled as shapes (its state does
+    # not exist yet).
     pool = ThreadPoolExecutor(max_workers=2 if (os.cpu_count() or 1) > 2 else 1)
     fin_future = eval_future = None
     fin_args = lambda st: (fin_jit, (st, data, np.int32(P), poison_array(tcfg, "finetune")))
