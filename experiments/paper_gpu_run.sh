@@ -51,10 +51,11 @@ if [ -f "$RUN/run.json" ]; then RESUME=--resume; echo "continuing $RUN (kept by 
 REM=$(( LIMIT - ($(date +%s) - T0) ))
 timeout "$REM" python3 -m experiments.train --config "$CONFIG" $D --out "$RUN" --quiet $RESUME \
   --set env.mode=discrete --set env.agent.solver_iterations=2 \
-  --set train.pretrain_iters="${PRETRAIN_ITERS:-5000}" --set train.perception_iters=50 --set train.pretrain_seconds="${PRETRAIN_S:-60}" \
+  --set train.pretrain_iters="${PRETRAIN_ITERS:-5000}" --set train.perception_iters=50 \
+  --set train.pretrain_seconds="${PRETRAIN_S:-60}" \
   --set train.finetune_iters=2000 --set train.finetune_seconds="${FINETUNE_S:-40}" --set train.ckpt_every=100000 \
-  --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 --set eval.train_baselines="(${BASELINES-expert})" \
-  --set eval.pictures=1 \
+  --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 \
+  --set eval.train_baselines="(${BASELINES-expert})" --set eval.pictures=1 \
   2>&1 | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/train.log"
 # everything but the checkpoints (a paper checkpoint is 650 MB)
 mkdir -p "$OUT/run"
