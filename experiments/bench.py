@@ -398,8 +398,10 @@ def _run_perception(args) -> dict:
     names = ["full"] + [v for v in args.variants.split(",") if v and v != "full"]
     impls = [i for i in args.conv_impls.split(",") if i]
     unknown = [v for v in names if v not in PERCEPTION_VARIANTS] + [i for i in impls if i not in CONV_IMPLS]
-    if unknown or not impls:
-        raise ValueError(f"--variants / --conv-impls: unknown {unknown or impls}; expected names from "
+    if not impls:
+        raise ValueError(f"--conv-impls is empty; expected a comma-separated list from {list(CONV_IMPLS)}")
+    if unknown:
+        raise ValueError(f"--variants / --conv-impls: unknown {unknown}; expected names from "
                          f"{list(PERCEPTION_VARIANTS)} and impls from {list(CONV_IMPLS)}")
     params = jax.jit(lambda k: P.perception_init(k, cfg.model))(jax.random.key(0))
     obs, tg = perception_inputs(cfg, args.batch)
