@@ -230,6 +230,7 @@ class RolloutOut(NamedTuple):
     active: jax.Array         # (T, B) bool: the episode was running at the step's start
     label: jax.Array          # (T, B) expert node
     node: jax.Array           # (T, B) executed node
+    choices: jax.Array        # (T, B) int: actions the planner could choose (STOP included)
     final_geodesic: jax.Array  # (B,) geodesic distance to the goal at the end
     stopped: jax.Array        # (B,) the agent chose STOP
     low_level_steps: jax.Array  # (B,) environment actions taken
@@ -282,15 +283,16 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
         node = jnp.where(teacher, label, sampled)
         ce, ok = node_ce(s_final, label)
         counted = active & ok
+        choices = out.scores.allowed.sum(-1).astype(jnp.int32)
         agent, out = model_lib.act(agent, out, node)
         state = execute(env, state, out, agent.graph.pos, tcfg.max_hops, **nav)
-        return (state, agent), (jnp.where(counted, ce, 0.0), counted, active, label, node)
+        return (state, agent), (jnp.where(counted, ce, 0.0), counted, active, label, node, choices)
 
     keys = jax.random.split(k_loop, tcfg.finetune_max_steps)
-    (state, agent), (ce, counted, active, label, node) = jax.lax.scan(body, (state, agent), keys)
+    (state, agent), (ce, counted, active, label, node, choices) = jax.lax.scan(body, (state, agent), keys)
     final = jax.vmap(env.geodesic_to_goal)(state)
-    return RolloutOut(ce=ce, counted=counted, active=active, label=label, node=node, final_geodesic=final,
-                      stopped=state.done, low_level_steps=state.step_count)
+    return RolloutOut(ce=ce, counted=counted, active=active, label=label, node=node, choices=choices,
+                      final_geodesic=final, stopped=state.done, low_level_steps=state.step_count)
 
 
 def rollout_agent_steps(out: RolloutOut) -> jax.Array:

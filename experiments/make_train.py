@@ -337,6 +337,9 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         metrics = {**terms, "sr_" + groups[-1]: succ[(rep - 1) * b:].mean(),
                    "ne_" + groups[-1]: out.final_geodesic[(rep - 1) * b:].mean(),
                    "agent_steps": out.active.sum().astype(jnp.float32),
+                   # STOP the only choice: such steps are counted with a CE of exactly 0, so a 0 loss with
+                   # this near 1 means the waypoints, not the planner, left nothing to learn
+                   "single_choice": ((out.choices <= 1) & out.counted).sum() / jnp.maximum(out.counted.sum(), 1),
                    "low_level_steps": out.low_level_steps.sum().astype(jnp.float32)}
         return terms["total"], metrics
 

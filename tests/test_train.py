@@ -187,6 +187,10 @@ def test_reference_run_completes_with_finite_losses(runs):
     assert any(r["grad_norm"] > 0 for r in ft), "fine-tuning never produced a gradient"
     for r in ft:
         assert r["loss/total"] == pytest.approx(0.2 * r["loss/ce_teacher"] + r["loss/ce_student"], rel=1e-5)
+        # the share of supervised steps where STOP was the only choice; all of them -> nothing to learn, CE 0
+        assert 0 <= r["metric/single_choice"] <= 1 and "loss/single_choice" not in r
+        if r["metric/single_choice"] == 1:
+            assert r["loss/ce_teacher"] == 0 and r["loss/ce_student"] == 0
     # run directory contents
     cfg = json.loads((ref / "config.json").read_text())
     assert cfg["name"] == "tiny" and cfg["train"]["pretrain_iters"] == P_ITERS
