@@ -375,7 +375,7 @@ def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, r
     episodes = _family_episodes(cfg, prep, R.canonical_family(family))[:cfg.eval.batch_size]
     if episodes:
         R.run_batches(cfg, baseline_params(cfg), episodes, "random", prep.spec, prep.sizes, tokenize, prep.tables,
-                      limit=1)
+                      limit=1, log_steps=False)
     return time.perf_counter() - t0
 
 

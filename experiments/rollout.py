@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Optional
 
@@ -202,6 +203,7 @@ class RolloutSpec(NamedTuple):
     random_stop_prob: float
     random_min_distance: float
     random_max_distance: float
+    log_steps: bool = False      # print a line per planning step (eval.log_steps)
 
 
 def step_limit(cfg, family: str) -> int:
@@ -220,7 +222,7 @@ def rollout_spec(cfg, families=FAMILIES, record: bool = False) -> RolloutSpec:
             raise ValueError(f"eval.{f} = {getattr(e, f)}: expected >= 1")
     return RolloutSpec(max(step_limit(cfg, f) for f in families), min(hops, cfg.model.graph_max_nodes - 1),
                        bool(record), float(e.grounding_radius), float(e.random_stop_prob),
-                       float(e.random_min_distance), float(e.random_max_distance))
+                       float(e.random_min_distance), float(e.random_max_distance), bool(e.log_steps))
 
 
 def eval_env_config(env_cfg):
@@ -534,6 +536,8 @@ def _build(cfg, spec: RolloutSpec):
                                expert_idx=ps2.expert_idx + consumed,
                                pred_object=jnp.where(active, act.pred_object, ps.pred_object),
                                stopped=ps2.stopped | stop_now)
+            if spec.log_steps:
+                jax.debug.callback(_log_step, t, active.sum(), st2.step_count.max())
             trace = {"pose": st.pose, "active": active, "stop": act.stop & active, "hops": act.hops,
                      "hop_mask": act.hop_mask & active[:, None]}
             return (st2, ps2, key), (trace, rec)
@@ -564,6 +568,14 @@ def _build(cfg, spec: RolloutSpec):
 
 
 _PROGRAMS: dict = {}
+_STEP_LOG = {"start": 0.0, "on": True}   # the running batch's host clock and whether its steps are told
+
+
+def _log_step(t, running, actions):
+    if _STEP_LOG["on"] and running > 0:
+        print(f"  eval planning step {int(t) + 1}: {int(running)} episodes were running, busiest at "
+              f"{int(actions)} low-level actions, {time.perf_counter() - _STEP_LOG['start']:.1f} s into the batch",
+              flush=True)
 
 
 def rollout_fn(cfg, spec: RolloutSpec):
@@ -590,11 +602,12 @@ def family_metrics(family: str, metrics: dict) -> dict:
 
 
 def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: RolloutSpec, sizes: Sizes,
-                tokenize, tables=None, key=None, progress=None, limit: int | None = None
+                tokenize, tables=None, key=None, progress=None, limit: int | None = None, log_steps: bool = True
                 ) -> list[tuple[list[HostEpisode], Any]]:
     """Run every episode (one family) in batches of cfg.eval.batch_size through the compiled program.
     tokenize(texts, max_len) -> (ids, mask) numpy; limit: planning-step limit (default the family's; a traced
-    argument, so any value runs the same program). -> [(episodes of the batch, RolloutOutput as numpy)]."""
+    argument, so any value runs the same program); log_steps: False silences a spec.log_steps program's lines
+    (a warm-up). -> [(episodes of the batch, RolloutOutput as numpy)]."""
     if policy not in POLICY_ID:
         raise ValueError(f"policy = {policy!r}: expected one of {POLICIES}")
     fams = {e.family for e in episodes}
@@ -612,6 +625,7 @@ def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: Rol
         chunk = episodes[i:i + bs]
         ids, mask = tokenize([e.instruction for e in chunk], sizes.token_len)
         batch = stack_batch(chunk, ids, mask, sizes, bs)
+        _STEP_LOG.update(start=time.perf_counter(), on=log_steps)
         res = fn(params, batch, tables, POLICY_ID[policy], fam in DISCRETE_FAMILIES, limit, jax.random.fold_in(key, i))
         out.append((chunk, jax.tree_util.tree_map(np.asarray, res)))
         if progress is not None:

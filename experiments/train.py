@@ -401,9 +401,14 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
         if warmed is not None:
             timings["eval_warm_up_s"] = warmed[0]
         t0 = time.perf_counter()
+        # said before it starts: on a GPU a continuous-mode evaluation takes minutes, and a run cut in it
+        # should show that it got there (eval.log_steps adds a line per planning step)
+        log(f"evaluating {cfg.train.family} {cfg.eval.split} ({', '.join(_eval_policies(cfg))}; program "
+            + (f"prepared and compiled during training in {warmed[0]:.0f} s)" if warmed else "compiles now)"))
         params = jax.device_get(state["params"])
         _evaluate(cfg, params, out, log, prepared=None if warmed is None else warmed[1])
         timings["eval_s"] = time.perf_counter() - t0
+        log(f"evaluation took {timings['eval_s']:.0f} s")
         _write_json(out / "summary.json", {**summary, "timings": timings})
     log(f"run directory {out} ({time.perf_counter() - t_start:.0f} s in all)")
     return final_path

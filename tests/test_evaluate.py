@@ -279,6 +279,29 @@ def test_warm_up_compiles_the_program_evaluate_uses(runs, root, prep):
     assert (out.planning_steps[:len(eps)] == 1).all() and not out.trace["active"][1:].any()
 
 
+def test_step_log_reports_each_planning_step_and_changes_nothing(prep, params, capsys):
+    """eval.log_steps prints, from inside the compiled rollout, one line per planning step (the scan's length)
+    with the episodes running and the busiest episode's actions; the results are those of the plain program."""
+    cfg = apply_overrides(CFG, ["eval.log_steps=true"])
+    spec = R.rollout_spec(cfg, record=True)
+    assert spec == prep.spec._replace(log_steps=True)
+    eps = EV._family_episodes(CFG, prep, "SynR2R-CE")[:3]
+    args = (eps, "expert", None, prep.sizes, EV.make_tokenizer(CFG), prep.tables)
+    run = lambda c, sp: R.run_batches(c, params, args[0], args[1], sp, *args[3:], limit=2)[0][1]
+    plain = run(CFG, prep.spec)
+    capsys.readouterr()
+    logged = run(cfg, spec)
+    jax.effects_barrier()
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "eval planning step" in ln]
+    # steps after every episode ended are not told
+    assert len(lines) == plain.trace["active"][:, :len(eps)].any(1).sum() == 2
+    assert lines[0].startswith("  eval planning step 1: 3 episodes were running, busiest at ")
+    assert f"busiest at {int(plain.actions.max())} low-level actions" in lines[-1]
+    assert lines[-1].endswith(" s into the batch")
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(logged)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
     """The CLI wiring (arguments, tables.md, results.json, one prediction file per row and family), with the
     evaluation itself replaced by the results computed above."""

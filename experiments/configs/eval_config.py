@@ -37,3 +37,8 @@ class EvalConfig:
     # evaluation of a training run draws into {run}/pictures; N > 0 compiles that evaluation with record=True
     # (its per-step outputs kept), so the strips cost no second program, which matters where compiling is slow
     pictures: int = 0
+    # one printed line per planning step of every batch (seconds since the batch began, episodes still running,
+    # low-level actions of the busiest episode), from inside the compiled rollout: shows where a long evaluation's
+    # time goes and how far a cut one got (continuous mode on a GPU, where MJX physics is latency bound); it
+    # compiles a program of its own
+    log_steps: bool = False
