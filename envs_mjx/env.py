@@ -250,23 +250,31 @@ class NavEnv:
         return state._replace(data=d, pose=jnp.where(active, pose, state.pose), path=path, path_len=path_len,
                               step_count=step_count, done=done, collided=jnp.bool_(False))
 
+    def _aim(self, state: State, target: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """move_to's controller -> (reached: within forward_step / 2 of target, the action toward it: a turn
+        while the heading error exceeds half a turn, else FORWARD)."""
+        a = self.cfg.agent
+        delta = target - state.pose[:2]
+        reached = jnp.linalg.norm(delta) <= a.forward_step / 2
+        err = wrap_angle(jnp.arctan2(delta[1], delta[0]) - state.pose[2])
+        action = jnp.where(jnp.abs(err) > math.radians(a.turn_angle_deg) / 2 + 1e-6,
+                           jnp.where(err > 0, TURN_LEFT, TURN_RIGHT), FORWARD)
+        return reached, action
+
+    def _act_toward(self, state: State, target: jax.Array, action: jax.Array) -> tuple[State, jax.Array]:
+        """One low-level action -> (state, blocked: a FORWARD that gained under 10 % of forward_step)."""
+        s2 = self.step(state, action)
+        progress = jnp.linalg.norm(target - state.pose[:2]) - jnp.linalg.norm(target - s2.pose[:2])
+        return s2, (action == FORWARD) & (progress < 0.1 * self.cfg.agent.forward_step)
+
     def move_to(self, state: State, target_xy: jax.Array, max_steps: int | jax.Array | None = None):
         """Continuous mode: turn toward `target_xy` and step forward until within forward_step / 2 of it,
         blocked (a FORWARD that gains under 10 % of forward_step), done, or `max_steps` low-level actions
         (default AgentConfig.max_move_steps). -> (state, info) with info = {reached, blocked, num_actions}.
         Re-aims before every step (turn while the heading error exceeds half a turn). Inside jit this is a
         lax.while_loop, so a vmapped batch runs until its slowest member finishes."""
-        a = self.cfg.agent
-        max_steps = a.max_move_steps if max_steps is None else max_steps
+        max_steps = self.cfg.agent.max_move_steps if max_steps is None else max_steps
         target = jnp.asarray(target_xy, jnp.float32)
-        half_turn = math.radians(a.turn_angle_deg) / 2
-
-        def policy(s):
-            delta = target - s.pose[:2]
-            reached = jnp.linalg.norm(delta) <= a.forward_step / 2
-            err = wrap_angle(jnp.arctan2(delta[1], delta[0]) - s.pose[2])
-            action = jnp.where(jnp.abs(err) > half_turn + 1e-6, jnp.where(err > 0, TURN_LEFT, TURN_RIGHT), FORWARD)
-            return reached, action
 
         def cond(c):
             s, i, reached, blocked = c
@@ -274,16 +282,51 @@ class NavEnv:
 
         def body(c):
             s, i, _, _ = c
-            reached, action = policy(s)
-            s2 = self.step(s, action)
-            progress = jnp.linalg.norm(target - s.pose[:2]) - jnp.linalg.norm(target - s2.pose[:2])
-            blocked = (action == FORWARD) & (progress < 0.1 * a.forward_step)
-            reached2, _ = policy(s2)
-            return s2, i + 1, reached2, blocked
+            s2, blocked = self._act_toward(s, target, self._aim(s, target)[1])
+            return s2, i + 1, self._aim(s2, target)[0], blocked
 
-        reached0, _ = policy(state)
+        reached0, _ = self._aim(state, target)
         s, n, reached, blocked = jax.lax.while_loop(cond, body, (state, jnp.int32(0), reached0, jnp.bool_(False)))
         return s, dict(reached=reached, blocked=blocked, num_actions=n)
+
+    def walk_hops(self, state: State, hops_xy: jax.Array, hop_mask: jax.Array,
+                  max_steps: int | jax.Array | None = None):
+        """Continuous mode: move_to each hop of hops_xy (H, 2) where hop_mask (H,), in turn, as ONE loop whose
+        iterations are exactly the low-level actions. The same actions as calling move_to hop after hop (each hop
+        up to `max_steps` actions; a blocked hop, or one not reached within them, ends the walk; so does the
+        episode's end), but under vmap a batch runs for its busiest episode's number of actions, where
+        hop-synchronised move_to calls run for the sum over hops of each hop's slowest episode. -> (state, info)
+        with info = {blocked, consumed: hops reached or given up as blocked, num_actions}."""
+        max_steps = self.cfg.agent.max_move_steps if max_steps is None else max_steps
+        hops_xy, h = jnp.asarray(hops_xy, jnp.float32), hops_xy.shape[0]
+        k = jnp.arange(h)
+        mask = jnp.asarray(hop_mask, bool)
+
+        def advance(s, i):
+            # the hops from i on that are already reached from here: move_to's zero-action exits, all at once
+            near = jnp.linalg.norm(hops_xy - s.pose[:2], axis=-1) <= self.cfg.agent.forward_step / 2
+            return jnp.min(jnp.where((k >= i) & ~(near & mask), k, h)).astype(jnp.int32)
+
+        def cond(c):
+            s, i, _, going = c[:4]
+            return going & (i < h) & mask[jnp.minimum(i, h - 1)] & ~s.done
+
+        def body(c):
+            s, i, n, going, _, consumed, total = c
+            target = hops_xy[i]
+            s2, blocked = self._act_toward(s, target, self._aim(s, target)[1])
+            reached = self._aim(s2, target)[0]
+            out_of_steps = ~blocked & ~reached & (n + 1 >= max_steps)
+            # after the episode's last action only the hop it reached counts (move_to's later calls are no-ops)
+            j = jnp.where(blocked, i + 1, jnp.where(s2.done, i + reached.astype(jnp.int32), advance(s2, i)))
+            return (s2, j, jnp.where(j > i, 0, n + 1), going & ~blocked & ~out_of_steps, blocked,
+                    consumed + (j - i), total + 1)
+
+        zero = jnp.int32(0)
+        i0 = jnp.where(state.done, zero, advance(state, zero))
+        init = (state, i0, zero, jnp.bool_(True), jnp.bool_(False), i0, zero)
+        s, _, _, _, blocked, consumed, total = jax.lax.while_loop(cond, body, init)
+        return s, dict(blocked=blocked, consumed=consumed, num_actions=total)
 
     def geodesic_to_goal(self, state: State, xy: jax.Array | None = None) -> jax.Array:
         """Geodesic metres from `xy` (..., 2) (default: the agent) to the episode goal (navgraph field)."""

@@ -29,6 +29,12 @@ perception  one forward and one forward + backward of the perception trunk's wei
 
     python -m experiments.bench perception [--config paper] [--batch 12] [--conv-impls im2col,lax]
 
+walk  a batch of multi-hop continuous-mode walks (random navigation-graph paths of mixed lengths) with
+      `NavEnv.walk_hops` against the hop-synchronised move_to schedule it replaced (the baseline): same actions,
+      call and compile time.
+
+    python -m experiments.bench walk [--config tiny] [--batch 16] [--hops 8] [--out bench_walk.json]
+
 Other benchmarks (model, train) register themselves in SUBCOMMANDS with (add_arguments, run).
 """
 from __future__ import annotations
@@ -208,6 +214,95 @@ def _print_row(row, _printed=[False]):
 
 
 register("env", _env_arguments, _run_env)
+
+
+# ---------------------------------------------------------------------------------------- walk
+def _walk_arguments(p: argparse.ArgumentParser):
+    p.add_argument("--config", default="tiny", help="config preset whose env section (houses, agent) is used")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--batch", type=int, default=16, help="episodes walking at once")
+    p.add_argument("--hops", type=int, default=8, help="hops per walk (train.max_hops is 8)")
+    p.add_argument("--houses", type=int, default=4, help="distinct generated houses, cycled over the batch")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--out", default="bench_walk.json")
+
+
+def hop_synchronised_walk(env, st, hops, hop_mask, max_steps: int):
+    """The executors' former schedule, kept as `bench walk`'s baseline and the test reference of walk_hops:
+    vmapped move_to one hop at a time for the whole batch, so each hop lasts as long as its slowest episode.
+    st: batched State; hops (B, H, 2); hop_mask (B, H). -> (state, blocked (B,), consumed (B,))."""
+    h = hops.shape[1]
+    move = jax.vmap(env.move_to)
+
+    def cond(c):
+        _, i, going, _, _ = c
+        return (i < h) & jnp.any(going & hop_mask[:, jnp.minimum(i, h - 1)])
+
+    def body(c):
+        s, i, going, blocked, consumed = c
+        on = going & hop_mask[:, i] & ~s.done
+        s2, info = move(s, hops[:, i], jnp.where(on, max_steps, 0))
+        hit = on & info["blocked"]
+        done_hop = on & (info["reached"] | info["blocked"])
+        return s2, i + 1, going & on & ~hit & info["reached"], blocked | hit, consumed + done_hop.astype(jnp.int32)
+
+    b = hops.shape[0]
+    init = (st, jnp.int32(0), jnp.ones((b,), bool), jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32))
+    s, _, _, blocked, consumed = jax.lax.while_loop(cond, body, init)
+    return s, blocked, consumed
+
+
+def _run_walk(args) -> dict:
+    """A batch of multi-hop walks along random navigation-graph paths of 1..--hops hops (as the planner's hop
+    lists, of mixed lengths) with env.walk_hops (one loop over actions) against the hop-synchronised move_to
+    schedule it replaced, on the same states: compile and call time, and a check that both took the same actions."""
+    from envs_mjx import navgraph as ng
+
+    args.views, args.hw = 1, 1                       # walking renders nothing
+    cfg, env, eps, stack_episodes = _env_setup(args)
+    rng = np.random.default_rng(0)
+    hops = np.zeros((args.batch, args.hops, 2), np.float32)
+    mask = np.zeros((args.batch, args.hops), bool)
+    graphs = {}
+    for b in range(args.batch):
+        seed = b % len(eps)
+        if seed not in graphs:
+            from envs_mjx.scenes import generate_house
+            graphs[seed] = ng.build_navgraph(generate_house(seed, cfg.scene), cfg.agent.radius)
+        g = graphs[seed]
+        v = int(np.flatnonzero(g.vp_mask)[0])             # _env_setup's start viewpoint
+        for k in range(int(rng.integers(1, args.hops + 1))):
+            nbrs = np.flatnonzero(g.adjacency[v])
+            if not len(nbrs):
+                break
+            v = int(rng.choice(nbrs))
+            hops[b, k], mask[b, k] = g.viewpoints[v], True
+    ep = stack_episodes([eps[i % len(eps)] for i in range(args.batch)])
+    state = jax.block_until_ready(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), args.batch),
+                                                                ep))
+    n = cfg.agent.max_move_steps
+    new = jax.jit(lambda s, h, m: jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None))(s, h, m, n)[0])
+    old = jax.jit(lambda s, h, m: hop_synchronised_walk(env, s, h, m, n)[0])
+    rows = {}
+    for name, fn in (("hop_synchronised", old), ("walk_hops", new)):
+        first, run, out = _timed(fn, state, jnp.asarray(hops), jnp.asarray(mask), repeats=args.repeats)
+        rows[name] = dict(compile_s=first - run, call_s=run, actions=np.asarray(out.step_count).tolist())
+    same = rows["walk_hops"]["actions"] == rows["hop_synchronised"]["actions"]
+    acts = np.asarray(rows["walk_hops"]["actions"])
+    print(f"{'schedule':>17} | {'call s':>8} {'compile s':>9} | batch {args.batch}, hops 1..{args.hops} "
+          f"(mean {mask.sum(1).mean():.1f}), actions per episode mean {acts.mean():.1f} max {acts.max()}")
+    for name, r in rows.items():
+        print(f"{name:>17} | {r['call_s']:>8.3f} {r['compile_s']:>9.1f}")
+    speedup = rows["hop_synchronised"]["call_s"] / rows["walk_hops"]["call_s"]
+    print(f"walk_hops is x{speedup:.2f} the hop-synchronised schedule; same actions per episode: {same}")
+    out = dict(benchmark="walk", device=_device(), config=args.config, overrides=args.set, batch=args.batch,
+               hops=args.hops, hops_per_walk=mask.sum(1).tolist(), results=rows, speedup=speedup, same_actions=same,
+               substeps_per_action=cfg.agent.physics_substeps)
+    _write_out(out, args.out)
+    return out
+
+
+register("walk", _walk_arguments, _run_walk)
 
 
 # ---------------------------------------------------------------------------------------- optim

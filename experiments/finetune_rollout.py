@@ -10,7 +10,7 @@ Rollout of B episodes for up to T planning steps, one `lax.scan`:
     label  = expert(graph, geodesic field)                        online expert over the agent's own graph
     node   = label (teacher forcing) | sample(softmax(s_final))  (student forcing)
     loss  += CE(s_final, label) on the steps where the episode is still running
-    state  = execute(state, node)                                 graph hops via env.move_to / env.teleport
+    state  = execute(state, node)                                 graph hops via env.walk_hops / env.teleport
 
 Teacher and student rollouts are the two halves of one batch of 2B (the same B episodes twice, a per-row
 `teacher` flag), so one compiled scan body serves both; the loss is
@@ -27,11 +27,11 @@ the goal than where it stands.
 Execution (`execute`, the evaluation rollout's rules, experiments.rollout): STOP ends the episode (the done flag
 and one action, as env.step(STOP)); any other node is reached along the graph's hop list
 (`graph_memory.shortest_path`, so a far frontier means going back through visited nodes), at most `max_hops`
-hops: continuous mode walks with the environment's controller (`env.move_to`: turn, step forward, at most
-`agent.max_move_steps` low-level actions per hop, walls stop or slide the agent; a hop not reached ends the
-walk), discrete mode teleports along navigation-graph edges (each hop to the neighbouring viewpoint nearest the
-hop's position). The graph then localises the agent wherever it actually arrived (model.act committed the target
-node).
+hops: continuous mode walks with the environment's controller (`env.walk_hops`, env.move_to hop by hop:
+turn, step forward, at most `agent.max_move_steps` low-level actions per hop, walls stop or slide the agent; a
+hop blocked or not reached ends the walk), discrete mode teleports along navigation-graph edges (each hop to the
+neighbouring viewpoint nearest the hop's position). The graph then localises the agent wherever it actually
+arrived (model.act committed the target node).
 """
 from __future__ import annotations
 
@@ -147,23 +147,9 @@ def stop_episodes(env: NavEnv, state: State, stop: jax.Array) -> State:
 
 
 def _walk(env: NavEnv, state: State, hops_xy, hop_ok, max_move_steps: int) -> State:
-    """Continuous: env.move_to each hop in turn (B, H, 2) where hop_ok (B, H); a hop not reached (blocked, or out
-    of max_move_steps actions) ends this step's walk."""
-    h = hops_xy.shape[1]
-    move = jax.vmap(env.move_to)
-
-    def cond(c):
-        _, i, going = c
-        return (i < h) & jnp.any(going & hop_ok[:, jnp.minimum(i, h - 1)])
-
-    def body(c):
-        s, i, going = c
-        on = going & hop_ok[:, i] & ~s.done
-        s, info = move(s, hops_xy[:, i], jnp.where(on, max_move_steps, 0))
-        return s, i + 1, going & on & info["reached"]
-
-    s, _, _ = jax.lax.while_loop(cond, body, (state, jnp.int32(0), hop_ok.any(-1)))
-    return s
+    """Continuous: walk to each hop (B, H, 2) where hop_ok (B, H) in turn (env.walk_hops, as the evaluation
+    rollout); a hop not reached (blocked, or out of max_move_steps actions) ends this step's walk."""
+    return jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None))(state, hops_xy, hop_ok, max_move_steps)[0]
 
 
 def _teleport_along(env: NavEnv, state: State, hops_xy, hop_ok, viewpoints, vp_mask, adjacency) -> State:

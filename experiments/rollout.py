@@ -4,10 +4,10 @@
 
 One `lax.scan` over at most `spec.max_steps` planning steps; every step asks the policy for an action (STOP,
 or a list of hop positions in the world frame) and the environment executes it: continuous mode (SynR2R-CE,
-SynRxR-CE) walks to each hop with `NavEnv.move_to` (MJX physics, low-level FORWARD / TURN actions), discrete
-mode (SynREVERIE) teleports along navigation-graph edges (each hop to the neighbouring viewpoint nearest the hop
-position). Metrics are computed at the end inside the same
-program (`p3nav_jax.metrics.navigation_metrics_batch`, `reverie_metrics_batch`).
+SynRxR-CE) walks to each hop with `NavEnv.walk_hops` (move_to hop by hop: MJX physics, low-level FORWARD / TURN
+actions), discrete mode (SynREVERIE) teleports along navigation-graph edges (each hop to the neighbouring
+viewpoint nearest the hop position). Metrics are computed at the end inside the same program
+(`p3nav_jax.metrics.navigation_metrics_batch`, `reverie_metrics_batch`).
 
 The policy, the mode and the step limit are traced scalars, so ONE compiled program serves every policy
 (`lax.switch`: only the chosen branch runs) and every family (`lax.cond` between the two executors); only the
@@ -424,27 +424,11 @@ class _Policies:
 
 # ================================================================================================ execution
 def _execute_continuous(env: NavEnv, st: State, act: Action, max_move_steps: int):
-    """Walk to each hop in turn with move_to; a blocked hop ends this step's walk.
+    """Walk to each hop in turn (env.walk_hops); a blocked hop ends this step's walk.
     -> (state, blocked (B,), consumed (B,) hops reached or given up as blocked)."""
-    h = act.hops.shape[1]
-    move = jax.vmap(env.move_to)
-
-    def cond(c):
-        _, i, going, _, _ = c
-        return (i < h) & jnp.any(going & act.hop_mask[:, jnp.minimum(i, h - 1)])
-
-    def body(c):
-        s, i, going, blocked, consumed = c
-        on = going & act.hop_mask[:, i] & ~s.done
-        s2, info = move(s, act.hops[:, i], jnp.where(on, max_move_steps, 0))
-        hit = on & info["blocked"]
-        done_hop = on & (info["reached"] | info["blocked"])
-        return s2, i + 1, going & on & ~hit & info["reached"], blocked | hit, consumed + done_hop.astype(jnp.int32)
-
-    b = st.pose.shape[0]
-    init = (st, jnp.int32(0), ~act.stop, jnp.zeros((b,), bool), jnp.zeros((b,), jnp.int32))
-    s, _, _, blocked, consumed = jax.lax.while_loop(cond, body, init)
-    return s, blocked, consumed
+    s, info = jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None))(st, act.hops, act.hop_mask & ~act.stop[:, None],
+                                                                max_move_steps)
+    return s, info["blocked"], info["consumed"]
 
 
 def _execute_discrete(env: NavEnv, st: State, act: Action, batch: EvalBatch):

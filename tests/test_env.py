@@ -299,6 +299,41 @@ def test_move_to(env, houses, episodes, fns):
     assert capsule_penetration(scenes[0], p[None, :2], CFG.agent)[0] < 0.02
 
 
+def test_walk_hops_matches_hop_synchronised_move_to(env, houses, episodes, fns):
+    """One loop over actions per episode (walk_hops, vmapped) takes exactly the actions of move_to called hop by
+    hop across the batch: hops along the navigation graph, a target beyond the outer wall (blocked or out of
+    actions), a hop already reached, masked tails, an episode that hits max_episode_steps mid-walk, and a
+    small max_steps. The reference is the schedule walk_hops replaced (`bench walk`'s baseline)."""
+    from experiments.bench import hop_synchronised_walk
+    scenes, graphs = houses
+    s0 = fns["reset_b"](jax.random.split(jax.random.PRNGKey(1), B), episodes)
+    hops, mask = np.zeros((B, 5, 2), np.float32), np.zeros((B, 5), bool)
+    for b, (sc, g) in enumerate(zip(scenes, graphs)):
+        start = np.asarray(s0.pose[b, :2])
+        i = int(np.argmin(np.linalg.norm(g.viewpoints - start, axis=1) + 1e9 * ~g.vp_mask))
+        j = int(np.flatnonzero(g.adjacency[i])[0])
+        k = int(np.flatnonzero(g.adjacency[j])[0])
+        x0, y0, x1, y1 = sc.bounds
+        hops[b] = [start, g.viewpoints[j], g.viewpoints[k], [x1 + 6.0, 0.5 * (y0 + y1)], g.viewpoints[j]]
+        mask[b, :5 - b] = True                                   # episode b's last b hops are padding
+    # episode 2 has 2 actions left before max_episode_steps ends it (its walk needs more)
+    s0 = s0._replace(step_count=s0.step_count.at[2].set(CFG.max_episode_steps - 2))
+    walk = jax.jit(jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None)), static_argnums=3)
+    ref = jax.jit(lambda s, h, m, n: hop_synchronised_walk(env, s, h, m, n), static_argnums=3)
+    for max_steps in (CFG.agent.max_move_steps, 3):
+        s_new, info = walk(s0, jnp.asarray(hops), jnp.asarray(mask), max_steps)
+        s_ref, blocked, consumed = ref(s0, jnp.asarray(hops), jnp.asarray(mask), max_steps)
+        for name in ("step_count", "path_len", "done", "collided"):
+            np.testing.assert_array_equal(getattr(s_new, name), getattr(s_ref, name), err_msg=name)
+        np.testing.assert_allclose(s_new.pose, s_ref.pose, atol=1e-6)
+        np.testing.assert_allclose(s_new.path, s_ref.path, atol=1e-6)
+        np.testing.assert_array_equal(info["blocked"], blocked)
+        np.testing.assert_array_equal(info["consumed"], consumed)
+        np.testing.assert_array_equal(info["num_actions"], s_new.step_count - s0.step_count)
+        assert bool(s_new.done[2]) and not bool(s_new.done[0])
+    assert (info["consumed"] < mask.sum(1)).any()                # the small max_steps cut some walk short
+
+
 def test_teleport_and_observe(env, houses, episodes, fns):
     scenes, graphs = houses
     g = graphs[1]
