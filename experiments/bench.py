@@ -103,6 +103,8 @@ def _env_arguments(p: argparse.ArgumentParser):
 
 
 def _env_setup(args):
+    """-> (env config, NavEnv, one EpisodeArrays per house starting at its first viewpoint, the houses'
+    navigation graphs, stack_episodes)."""
     from envs_mjx import navgraph as ng
     from envs_mjx.env import NavEnv, stack_episodes
     from envs_mjx.scenes import generate_house
@@ -112,20 +114,21 @@ def _env_setup(args):
     cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, num_views=args.views, height=args.hw,
                                                               width=args.hw))
     env = NavEnv(cfg)
-    eps = []
+    eps, graphs = [], []
     for seed in range(args.houses):
         scene = generate_house(seed, cfg.scene)
         g = ng.build_navgraph(scene, cfg.agent.radius)
         vp = g.viewpoints[g.vp_mask]
         eps.append(env.episode_arrays(scene, (vp[0, 0], vp[0, 1], 0.0), vp[-1], navgraph=g))
-    return cfg, env, eps, stack_episodes
+        graphs.append(g)
+    return cfg, env, eps, graphs, stack_episodes
 
 
 def _run_env(args) -> dict:
     from envs_mjx import render
     from envs_mjx.env import FORWARD, TURN_LEFT
 
-    cfg, env, eps, stack_episodes = _env_setup(args)
+    cfg, env, eps, _, stack_episodes = _env_setup(args)
     batches = [int(b) for b in str(args.batch).split(",") if b]
     n_act = args.actions
     rays_per_env = args.views * args.hw * args.hw
@@ -256,20 +259,13 @@ def _run_walk(args) -> dict:
     """A batch of multi-hop walks along random navigation-graph paths of 1..--hops hops (as the planner's hop
     lists, of mixed lengths) with env.walk_hops (one loop over actions) against the hop-synchronised move_to
     schedule it replaced, on the same states: compile and call time, and a check that both took the same actions."""
-    from envs_mjx import navgraph as ng
-
     args.views, args.hw = 1, 1                       # walking renders nothing
-    cfg, env, eps, stack_episodes = _env_setup(args)
+    cfg, env, eps, graphs, stack_episodes = _env_setup(args)
     rng = np.random.default_rng(0)
     hops = np.zeros((args.batch, args.hops, 2), np.float32)
     mask = np.zeros((args.batch, args.hops), bool)
-    graphs = {}
     for b in range(args.batch):
-        seed = b % len(eps)
-        if seed not in graphs:
-            from envs_mjx.scenes import generate_house
-            graphs[seed] = ng.build_navgraph(generate_house(seed, cfg.scene), cfg.agent.radius)
-        g = graphs[seed]
+        g = graphs[b % len(graphs)]
         v = int(np.flatnonzero(g.vp_mask)[0])             # _env_setup's start viewpoint
         for k in range(int(rng.integers(1, args.hops + 1))):
             nbrs = np.flatnonzero(g.adjacency[v])

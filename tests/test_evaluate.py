@@ -280,14 +280,16 @@ def test_warm_up_compiles_the_program_evaluate_uses(runs, root, prep):
 
 
 def test_step_log_reports_each_planning_step_and_changes_nothing(prep, params, capsys):
-    """eval.log_steps prints, from inside the compiled rollout, one line per planning step (the scan's length)
-    with the episodes running and the busiest episode's actions; the results are those of the plain program."""
+    """eval.log_steps prints, from inside the compiled rollout, one line per planning step in which some episode
+    was running, with the episodes running and the busiest episode's actions; the results are those of the plain
+    program."""
     cfg = apply_overrides(CFG, ["eval.log_steps=true"])
     spec = R.rollout_spec(cfg, record=True)
     assert spec == prep.spec._replace(log_steps=True)
     eps = EV._family_episodes(CFG, prep, "SynR2R-CE")[:3]
-    args = (eps, "expert", None, prep.sizes, EV.make_tokenizer(CFG), prep.tables)
-    run = lambda c, sp: R.run_batches(c, params, args[0], args[1], sp, *args[3:], limit=2)[0][1]
+    tokenize = EV.make_tokenizer(CFG)
+    run = lambda c, sp: R.run_batches(c, params, eps, "expert", sp, prep.sizes, tokenize, prep.tables,
+                                      limit=2)[0][1]
     plain = run(CFG, prep.spec)
     capsys.readouterr()
     logged = run(cfg, spec)
