@@ -85,6 +85,22 @@ class Obs(NamedTuple):
     pose: jax.Array
 
 
+class Walk(NamedTuple):
+    """A walk along hops in progress (NavEnv.walk_start / walk_action / walking): state the env State; hops (H, 2)
+    world positions, mask (H,); hop () the hop walked to (H once past the last); hop_actions () actions spent on
+    it; going () no hop was blocked or ran out of actions; blocked () the last hop given up was blocked;
+    consumed () hops reached or given up as blocked; actions () low-level actions taken."""
+    state: State
+    hops: jax.Array
+    mask: jax.Array
+    hop: jax.Array
+    hop_actions: jax.Array
+    going: jax.Array
+    blocked: jax.Array
+    consumed: jax.Array
+    actions: jax.Array
+
+
 def wrap_angle(a):
     """Angles mapped to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
@@ -289,44 +305,58 @@ class NavEnv:
         s, n, reached, blocked = jax.lax.while_loop(cond, body, (state, jnp.int32(0), reached0, jnp.bool_(False)))
         return s, dict(reached=reached, blocked=blocked, num_actions=n)
 
+    def walk_start(self, state: State, hops_xy: jax.Array, hop_mask: jax.Array) -> Walk:
+        """A walk to each hop of hops_xy (H, 2) where hop_mask (H,), in turn, not yet begun (hops already
+        reached from here are skipped at once, as move_to's zero-action calls would be)."""
+        hops_xy = jnp.asarray(hops_xy, jnp.float32)
+        mask = jnp.asarray(hop_mask, bool)
+        zero = jnp.int32(0)
+        i0 = jnp.where(state.done, zero, self._next_hop(state, hops_xy, mask, zero))
+        return Walk(state=state, hops=hops_xy, mask=mask, hop=i0, hop_actions=zero, going=jnp.bool_(True),
+                    blocked=jnp.bool_(False), consumed=i0, actions=zero)
+
+    def _next_hop(self, s: State, hops_xy, mask, i) -> jax.Array:
+        """The first hop from i on that is not already reached from here (H when none is left)."""
+        h = hops_xy.shape[0]
+        k = jnp.arange(h)
+        near = jnp.linalg.norm(hops_xy - s.pose[:2], axis=-1) <= self.cfg.agent.forward_step / 2
+        return jnp.min(jnp.where((k >= i) & ~(near & mask), k, h)).astype(jnp.int32)
+
+    @staticmethod
+    def walking(w: Walk) -> jax.Array:
+        """() bool: the walk has an action left to take."""
+        h = w.hops.shape[0]
+        return w.going & (w.hop < h) & w.mask[jnp.minimum(w.hop, h - 1)] & ~w.state.done
+
+    def walk_action(self, w: Walk, max_steps: int | jax.Array | None = None) -> Walk:
+        """The walk's next low-level action (call only while `walking(w)`): move_to's controller toward the
+        current hop; a blocked hop, or one not reached within `max_steps` actions (default max_move_steps),
+        ends the walk."""
+        max_steps = self.cfg.agent.max_move_steps if max_steps is None else max_steps
+        i, n = w.hop, w.hop_actions
+        target = w.hops[i]
+        s2, blocked = self._act_toward(w.state, target, self._aim(w.state, target)[1])
+        reached = self._aim(s2, target)[0]
+        out_of_steps = ~blocked & ~reached & (n + 1 >= max_steps)
+        # after the episode's last action only the hop it reached counts (move_to's later calls are no-ops)
+        j = jnp.where(blocked, i + 1, jnp.where(s2.done, i + reached.astype(jnp.int32),
+                                                self._next_hop(s2, w.hops, w.mask, i)))
+        return w._replace(state=s2, hop=j, hop_actions=jnp.where(j > i, 0, n + 1),
+                          going=w.going & ~blocked & ~out_of_steps, blocked=blocked, consumed=w.consumed + (j - i),
+                          actions=w.actions + 1)
+
     def walk_hops(self, state: State, hops_xy: jax.Array, hop_mask: jax.Array,
                   max_steps: int | jax.Array | None = None):
         """Continuous mode: move_to each hop of hops_xy (H, 2) where hop_mask (H,), in turn, as ONE loop whose
-        iterations are exactly the low-level actions. The same actions as calling move_to hop after hop (each hop
-        up to `max_steps` actions; a blocked hop, or one not reached within them, ends the walk; so does the
-        episode's end), but under vmap a batch runs for its busiest episode's number of actions, where
-        hop-synchronised move_to calls run for the sum over hops of each hop's slowest episode. -> (state, info)
-        with info = {blocked, consumed: hops reached or given up as blocked, num_actions}."""
-        max_steps = self.cfg.agent.max_move_steps if max_steps is None else max_steps
-        hops_xy, h = jnp.asarray(hops_xy, jnp.float32), hops_xy.shape[0]
-        k = jnp.arange(h)
-        mask = jnp.asarray(hop_mask, bool)
-
-        def advance(s, i):
-            # the hops from i on that are already reached from here: move_to's zero-action exits, all at once
-            near = jnp.linalg.norm(hops_xy - s.pose[:2], axis=-1) <= self.cfg.agent.forward_step / 2
-            return jnp.min(jnp.where((k >= i) & ~(near & mask), k, h)).astype(jnp.int32)
-
-        def cond(c):
-            s, i, _, going = c[:4]
-            return going & (i < h) & mask[jnp.minimum(i, h - 1)] & ~s.done
-
-        def body(c):
-            s, i, n, going, _, consumed, total = c
-            target = hops_xy[i]
-            s2, blocked = self._act_toward(s, target, self._aim(s, target)[1])
-            reached = self._aim(s2, target)[0]
-            out_of_steps = ~blocked & ~reached & (n + 1 >= max_steps)
-            # after the episode's last action only the hop it reached counts (move_to's later calls are no-ops)
-            j = jnp.where(blocked, i + 1, jnp.where(s2.done, i + reached.astype(jnp.int32), advance(s2, i)))
-            return (s2, j, jnp.where(j > i, 0, n + 1), going & ~blocked & ~out_of_steps, blocked,
-                    consumed + (j - i), total + 1)
-
-        zero = jnp.int32(0)
-        i0 = jnp.where(state.done, zero, advance(state, zero))
-        init = (state, i0, zero, jnp.bool_(True), jnp.bool_(False), i0, zero)
-        s, _, _, _, blocked, consumed, total = jax.lax.while_loop(cond, body, init)
-        return s, dict(blocked=blocked, consumed=consumed, num_actions=total)
+        iterations are exactly the low-level actions (walk_start, then walk_action while walking). The same
+        actions as calling move_to hop after hop (each hop up to `max_steps` actions; a blocked hop, or one not
+        reached within them, ends the walk; so does the episode's end), but under vmap a batch runs for its
+        busiest episode's number of actions, where hop-synchronised move_to calls run for the sum over hops of
+        each hop's slowest episode. -> (state, info) with info = {blocked, consumed: hops reached or given up as
+        blocked, num_actions}."""
+        w = jax.lax.while_loop(self.walking, lambda w: self.walk_action(w, max_steps),
+                               self.walk_start(state, hops_xy, hop_mask))
+        return w.state, dict(blocked=w.blocked, consumed=w.consumed, num_actions=w.actions)
 
     def geodesic_to_goal(self, state: State, xy: jax.Array | None = None) -> jax.Array:
         """Geodesic metres from `xy` (..., 2) (default: the agent) to the episode goal (navgraph field)."""

@@ -35,6 +35,12 @@ walk  a batch of multi-hop continuous-mode walks (random navigation-graph paths 
 
     python -m experiments.bench walk [--config tiny] [--batch 16] [--hops 8] [--out bench_walk.json]
 
+schedule  one batch of evaluation episodes through the compiled rollout under several planning quorums
+      (eval.plan_quorum; the first, default lock-step 1, is the baseline): seconds per batch, planning rounds,
+      loop iterations, and whether every episode's path was the same.
+
+    python -m experiments.bench schedule [--config tiny] [--policies model,random,expert] [--quorums 1,0]
+
 Other benchmarks (model, train) register themselves in SUBCOMMANDS with (add_arguments, run).
 """
 from __future__ import annotations
@@ -299,6 +305,85 @@ def _run_walk(args) -> dict:
 
 
 register("walk", _walk_arguments, _run_walk)
+
+
+# ---------------------------------------------------------------------------------------- schedule
+def _schedule_arguments(p: argparse.ArgumentParser):
+    p.add_argument("--config", default="tiny")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--data", default=None, help="dataset folder (default: train.data_root/NAME, built if missing)")
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--family", default="r2r", help="r2r or rxr (continuous mode; discrete mode never walks)")
+    p.add_argument("--policies", default="model,random,expert")
+    p.add_argument("--quorums", default="1,0", help="eval.plan_quorum values; the first is the baseline")
+    p.add_argument("--checkpoint", default=None, help="model parameters (default: model.init with --seed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--out", default="bench_schedule.json")
+
+
+def _run_schedule(args) -> dict:
+    """One batch of evaluation episodes (eval.batch_size of the split's first) through the compiled rollout under
+    each planning quorum (a traced argument: one program): seconds per batch, planning rounds, loop iterations,
+    and a check that every quorum gave every episode the same path."""
+    from experiments import evaluate as EV
+    from experiments import rollout as R
+    from experiments.configs import apply_overrides, get_config
+    from p3nav_jax import model as M
+    cfg = apply_overrides(get_config(args.config), args.set)
+    quorums = [float(q) for q in args.quorums.split(",") if q]
+    policies = [p for p in args.policies.split(",") if p]
+    if not quorums or not policies:
+        raise SystemExit("--quorums and --policies: expected comma-separated non-empty lists")
+    fam = R.canonical_family(args.family)
+    if fam in R.DISCRETE_FAMILIES:
+        raise SystemExit(f"--family {args.family}: discrete mode teleports, its schedule has nothing to compare")
+    prep = EV.prepare(cfg, args.split, args.data)
+    eps = EV._family_episodes(cfg, prep, fam)[:cfg.eval.batch_size]
+    if args.checkpoint:
+        params = EV.load_params(cfg, args.checkpoint)[0]
+    else:
+        t0 = time.perf_counter()
+        params = jax.block_until_ready(M.init(jax.random.PRNGKey(args.seed), cfg.model))
+        print(f"model.init (seed {args.seed}, untrained): {time.perf_counter() - t0:.1f} s")
+    tokenize = EV.make_tokenizer(cfg)
+    rows, first_s = [], None
+    for pol in policies:
+        base = None
+        for q in quorums:
+            run = lambda: R.run_batches(cfg, params, eps, pol, prep.spec, prep.sizes, tokenize, prep.tables,
+                                        quorum=q)[0][1]
+            if first_s is None:
+                t0 = time.perf_counter()
+                run()
+                first_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for _ in range(args.repeats):
+                out = run()
+            sec = (time.perf_counter() - t0) / args.repeats
+            base = base or (sec, out)
+            rows.append(dict(policy=pol, quorum=q, batch_s=sec, rounds=int(out.rounds),
+                             iterations=int(out.iterations), busiest_actions=int(out.actions.max()),
+                             mean_actions=float(out.actions[:len(eps)].mean()),
+                             planning_steps=float(out.planning_steps[:len(eps)].mean()),
+                             same_paths=bool(np.array_equal(out.path, base[1].path)),
+                             speedup=base[0] / sec))
+    print(f"{args.config}, {fam} {args.split}, {len(eps)} episodes in a batch of {cfg.eval.batch_size}, "
+          f"{_device()}; first call (compile + run) {first_s:.1f} s")
+    print(f"{'policy':>7} {'quorum':>6} | {'batch s':>8} {'x base':>6} | {'rounds':>6} {'iters':>6} | "
+          f"{'busiest':>7} {'mean act':>8} {'steps':>5} | same paths")
+    for r in rows:
+        print(f"{r['policy']:>7} {r['quorum']:>6.2f} | {r['batch_s']:>8.2f} {r['speedup']:>6.2f} | {r['rounds']:>6} "
+              f"{r['iterations']:>6} | {r['busiest_actions']:>7} {r['mean_actions']:>8.1f} "
+              f"{r['planning_steps']:>5.1f} | {r['same_paths']}")
+    out = dict(benchmark="schedule", device=_device(), config=args.config, overrides=args.set, family=fam,
+               split=args.split, episodes=len(eps), batch=cfg.eval.batch_size, checkpoint=args.checkpoint,
+               first_call_s=first_s, substeps_per_action=cfg.env.agent.physics_substeps, results=rows)
+    _write_out(out, args.out)
+    return out
+
+
+register("schedule", _schedule_arguments, _run_schedule)
 
 
 # ---------------------------------------------------------------------------------------- optim

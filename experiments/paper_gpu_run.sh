@@ -28,9 +28,11 @@
 # - fine-tuning teleports (env.mode=discrete): MJX physics on the GPU is latency bound (32 ms per mjx.step at any
 #   batch), so a continuous fine-tuning iteration would take about a minute; the evaluation stays continuous.
 # - 2 solver iterations instead of 8 (CPU: wall penetration 1.56 cm vs 1.22 cm).
-# - eval.log_steps: a line per planning step from inside the evaluation, whose continuous-mode walking is the
-#   longest part of a call (H200, 2026-12-16: 32 val_unseen episodes still unfinished after some 6 minutes, and
-#   the cut call said nothing of how far they had got).
+# - eval.log_steps: lines from inside the evaluation (a planning round at most every 5 s, a summary per batch),
+#   whose continuous-mode walking is the longest part of a call (H200, 2026-12-16, lock-step planning: 32
+#   val_unseen episodes still unfinished after some 6 minutes, and the cut call said nothing of how far they had
+#   got). eval.plan_quorum=0 (the default, set here to say so): episodes plan as their own walks end, so the batch
+#   lasts about as long as its busiest episode's actions instead of the sum of every step's slowest walk.
 # - XLA: no autotuning and no Triton GEMM fusions (cuBLAS serves the matmuls): both cut compile time, the long
 #   pole of a short run (the XLA of JAX 0.11 no longer knows --xla_gpu_enable_llvm_module_compilation_parallelism).
 set -u
@@ -58,7 +60,7 @@ timeout "$REM" python3 -m experiments.train --config "$CONFIG" $D --out "$RUN" -
   --set train.pretrain_seconds="${PRETRAIN_S:-60}" \
   --set train.finetune_iters=2000 --set train.finetune_seconds="${FINETUNE_S:-40}" --set train.ckpt_every=100000 \
   --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 \
-  --set eval.train_baselines="(${BASELINES-expert})" --set eval.pictures=1 --set eval.log_steps=true \
+  --set eval.train_baselines="(${BASELINES-expert})" --set eval.pictures=1 --set eval.log_steps=true --set eval.plan_quorum=0 \
   2>&1 | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/train.log"
 # everything but the checkpoints (a paper checkpoint is 650 MB)
 mkdir -p "$OUT/run"

@@ -1,13 +1,24 @@
 """The evaluation rollout: a batch of episodes, any policy, one compiled program.
 
-    out = rollout_fn(cfg, spec)(params, batch, tables, policy_id, discrete, step_limit, key)
+    out = rollout_fn(cfg, spec)(params, batch, tables, policy_id, discrete, step_limit, key, quorum)
 
-One `lax.scan` over at most `spec.max_steps` planning steps; every step asks the policy for an action (STOP,
-or a list of hop positions in the world frame) and the environment executes it: continuous mode (SynR2R-CE,
-SynRxR-CE) walks to each hop with `NavEnv.walk_hops` (move_to hop by hop: MJX physics, low-level FORWARD / TURN
-actions), discrete mode (SynREVERIE) teleports along navigation-graph edges (each hop to the neighbouring
-viewpoint nearest the hop position). Metrics are computed at the end inside the same program
-(`p3nav_jax.metrics.navigation_metrics_batch`, `reverie_metrics_batch`).
+Every planning step of an episode asks the policy for an action (STOP, or a list of hop positions in the world
+frame) and the environment executes it: continuous mode (SynR2R-CE, SynRxR-CE) walks to each hop in turn
+(`NavEnv.walk_start` / `walk_action`: move_to hop by hop, MJX physics, low-level FORWARD / TURN actions), discrete
+mode (SynREVERIE) teleports along navigation-graph edges (each hop to the neighbouring viewpoint nearest the hop
+position). Metrics are computed at the end inside the same program (`p3nav_jax.metrics.navigation_metrics_batch`,
+`reverie_metrics_batch`).
+
+Schedule: one `lax.while_loop` whose iteration is a planning round (if due) and then one low-level action of
+every walking episode. A planning round decides the next step of every running episode whose last step is over;
+it is due once at least `quorum` (eval.plan_quorum) of the running episodes wait, or when none walks. With
+quorum 1 the batch plans in lock-step (a step lasts as long as the batch's longest walk: the time of a batch is
+about the sum over steps of the slowest walk, which made continuous-mode evaluation on a GPU, where each action
+is tens of milliseconds of latency-bound MJX physics, take many minutes); smaller quorums let episodes plan as
+their own walks end, so the loop lasts about as long as the episode with the most actions, at the price of more
+planning rounds (each one runs the policy on the whole batch). An episode's decisions depend only on its own
+state, key and step (per-episode keys), so the per-episode results are the same under every quorum (tested);
+only `RolloutOutput.rounds` / `iterations` change.
 
 The policy, the mode and the step limit are traced scalars, so ONE compiled program serves every policy
 (`lax.switch`: only the chosen branch runs) and every family (`lax.cond` between the two executors); only the
@@ -257,7 +268,9 @@ class RolloutOutput(NamedTuple):
     path (B, L, 3) executed poses, path_len (B,); planning_steps (B,) steps taken; actions (B,) low-level actions
     (STOP included); pred_object (B,); final_vp (B,) nearest viewpoint at the end; stopped (B,) ended by STOP (not
     by the action budget); trace: per planning step (leading axis T) pose (T, B, 3) at decision time, active (T, B),
-    stop, hops, hop_mask; records: the model's per-step outputs (T, B, ...) when spec.record, else {}."""
+    stop, hops, hop_mask; records: the model's per-step outputs (T, B, ...) when spec.record, else {}; rounds ()
+    planning rounds and iterations () loop iterations (each one low-level action of every walking episode) the
+    batch took: its schedule, which `plan_quorum` sets and the per-episode results do not depend on."""
     metrics: dict
     path: jax.Array
     path_len: jax.Array
@@ -268,6 +281,8 @@ class RolloutOutput(NamedTuple):
     stopped: jax.Array
     trace: dict
     records: dict
+    rounds: jax.Array
+    iterations: jax.Array
 
 
 def _nearest_vp(batch: EvalBatch, xy: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -303,8 +318,9 @@ def panorama_order(num_views: int) -> np.ndarray:
 
 
 class _Policies:
-    """The four policies as lax.switch branches: (params, ps, st, batch, tables, key, t, discrete) ->
-    (ps, Action, record)."""
+    """The four policies as lax.switch branches: (params, ps, st, batch, tables, keys, t, discrete) ->
+    (ps, Action, record); keys (B,) and t (B,) are each episode's key and planning step (episodes of one batch
+    may be at different steps), so an episode's decisions never depend on the rest of its batch."""
 
     def __init__(self, cfg, env: NavEnv, spec: RolloutSpec):
         self.cfg, self.env, self.spec = cfg, env, spec
@@ -325,7 +341,7 @@ class _Policies:
             pos, mask = jnp.pad(pos, ((0, 0), (0, pad), (0, 0))), jnp.pad(mask, ((0, 0), (0, pad)))
         return pos[:, :p], mask[:, :p]
 
-    def model(self, params, ps: PolicyState, st: State, batch: EvalBatch, tables, key, t, discrete):
+    def model(self, params, ps: PolicyState, st: State, batch: EvalBatch, tables, keys, t, discrete):
         obs = self._observe(st)
         ext = self._external(st, batch, tables) if self.cfg.model.external_waypoints else (None, None)
         aobs = M.AgentObs(rgb=obs.rgb, depth=obs.depth, pose=obs.pose, ext_waypoints=ext[0], ext_waypoint_mask=ext[1])
@@ -352,22 +368,23 @@ class _Policies:
                 "node": out.node}
 
     # -------------------------------------------------------------------------------------------- random
-    def random(self, params, ps, st, batch, tables, key, t, discrete):
+    def random(self, params, ps, st, batch, tables, keys, t, discrete):
         s = self.spec
         b = st.pose.shape[0]
-        k_stop, k_ang, k_dist, k_vp = jax.random.split(key, 4)
-        stop = jax.random.uniform(k_stop, (b,)) < s.random_stop_prob
+        ks = jax.vmap(lambda k: jax.random.split(k, 4))(keys)            # per episode: its draws depend on
+        uniform = jax.vmap(lambda k, lo, hi: jax.random.uniform(k, minval=lo, maxval=hi), (0, None, None))
+        stop = uniform(ks[:, 0], 0.0, 1.0) < s.random_stop_prob          # (episode, step) alone, not on the batch
 
         def cont():
-            ang = st.pose[:, 2] + jax.random.uniform(k_ang, (b,), minval=-math.pi, maxval=math.pi)
-            d = jax.random.uniform(k_dist, (b,), minval=s.random_min_distance, maxval=s.random_max_distance)
+            ang = st.pose[:, 2] + uniform(ks[:, 1], -math.pi, math.pi)
+            d = uniform(ks[:, 2], s.random_min_distance, s.random_max_distance)
             return st.pose[:, :2] + d[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1), stop
 
         def disc():
             cur, _ = _nearest_vp(batch, st.pose[:, :2])
             nb = jnp.take_along_axis(batch.adjacency, cur[:, None, None], 1)[:, 0] & batch.vp_mask
             logits = jnp.where(nb, 0.0, -jnp.inf)
-            v = jax.random.categorical(k_vp, jnp.where(nb.any(-1, keepdims=True), logits, 0.0), axis=-1)
+            v = jax.vmap(jax.random.categorical)(ks[:, 3], jnp.where(nb.any(-1, keepdims=True), logits, 0.0))
             xy = jnp.take_along_axis(batch.viewpoints, v[:, None, None], 1)[:, 0]
             return xy, stop | ~nb.any(-1)
 
@@ -376,7 +393,7 @@ class _Policies:
         return ps, Action(stop, hops, mask, jnp.full((b,), -1, jnp.int32)), {}
 
     # ------------------------------------------------------------------------------------------- forward
-    def forward(self, params, ps, st, batch, tables, key, t, discrete):
+    def forward(self, params, ps, st, batch, tables, keys, t, discrete):
         s = self.spec
         b = st.pose.shape[0]
         yaw = st.pose[:, 2]
@@ -399,16 +416,8 @@ class _Policies:
         hops, mask = _single_hop(target, s.max_hops, stop)
         return ps, Action(stop, hops, mask, jnp.full((b,), -1, jnp.int32)), {}
 
-    # ---------------------------------------------------------------------------------------------- idle
-    def idle(self, params, ps, st, batch, tables, key, t, discrete):
-        """Every episode has ended: nothing to decide (STOP everywhere, no hops)."""
-        b = st.pose.shape[0]
-        h = self.spec.max_hops
-        return ps, Action(jnp.ones((b,), bool), jnp.zeros((b, h, 2), jnp.float32), jnp.zeros((b, h), bool),
-                          jnp.full((b,), -1, jnp.int32)), {}
-
     # -------------------------------------------------------------------------------------------- expert
-    def expert(self, params, ps, st, batch, tables, key, t, discrete):
+    def expert(self, params, ps, st, batch, tables, keys, t, discrete):
         """All remaining viewpoints of the shortest path as hops. The executor advances expert_idx past every hop
         it reached, or gave up on as blocked (the expert then heads straight for the following viewpoint)."""
         h = self.spec.max_hops
@@ -423,19 +432,16 @@ class _Policies:
 
 
 # ================================================================================================ execution
-def _execute_continuous(env: NavEnv, st: State, act: Action, max_move_steps: int):
-    """Walk to each hop in turn (env.walk_hops); a blocked hop ends this step's walk.
-    -> (state, blocked (B,), consumed (B,) hops reached or given up as blocked)."""
-    s, info = jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None))(st, act.hops, act.hop_mask & ~act.stop[:, None],
-                                                                max_move_steps)
-    return s, info["blocked"], info["consumed"]
+def _select(mask, new, old):
+    """Per-episode choice between two batched pytrees: new where mask (B,), else old."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(_bcast(mask, a), a, b), new, old)
 
 
 def _execute_discrete(env: NavEnv, st: State, act: Action, batch: EvalBatch):
     """Teleport hop by hop along navigation-graph edges, as a discrete simulator offers only the navigable
     neighbours: a hop to (within DISCRETE_SAME of) the viewpoint the agent stands on is a no-op, any other hop
     moves to the neighbour of the current viewpoint nearest to the hop position.
-    -> (state, blocked (B,) False, consumed (B,) hops executed)."""
+    -> (state, consumed (B,) hops executed)."""
     h = act.hops.shape[1]
     tele = jax.vmap(env.teleport)
 
@@ -452,13 +458,10 @@ def _execute_discrete(env: NavEnv, st: State, act: Action, batch: EvalBatch):
         go = on & ~here & nb.any(-1)
         delta = xy - s.pose[:, :2]
         yaw = jnp.where(go, jnp.arctan2(delta[:, 1], delta[:, 0]), s.pose[:, 2])
-        moved = tele(s, xy, yaw)
-        s = jax.tree_util.tree_map(lambda new, old: jnp.where(_bcast(go, new), new, old), moved, s)
-        return s, consumed + on.astype(jnp.int32)
+        return _select(go, tele(s, xy, yaw), s), consumed + on.astype(jnp.int32)
 
     b = st.pose.shape[0]
-    s, consumed = jax.lax.fori_loop(0, h, body, (st, jnp.zeros((b,), jnp.int32)))
-    return s, jnp.zeros((b,), bool), consumed
+    return jax.lax.fori_loop(0, h, body, (st, jnp.zeros((b,), jnp.int32)))
 
 
 def _bcast(mask, x):
@@ -466,8 +469,32 @@ def _bcast(mask, x):
 
 
 # ================================================================================================ program
+class _Loop(NamedTuple):
+    """The rollout loop's carry. walk: the batch's walks (env.Walk, leading axis B), whose `state` is the
+    environment state of every episode; pending (B,) a planning step was decided and its walk has not been
+    concluded; pend_stop, pend_final (B,) that step's STOP and whether it was the episode's last allowed step;
+    t (B,) planning steps taken; trace / records (T, B, ...) per planning step, written at (t, episode)."""
+    walk: Any
+    ps: PolicyState
+    pending: jax.Array
+    pend_stop: jax.Array
+    pend_final: jax.Array
+    t: jax.Array
+    trace: dict
+    records: dict
+    rounds: jax.Array
+    iterations: jax.Array
+
+
 def _zeros_like_shapes(shapes):
     return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _write_step(arrays: dict, values: dict, t: jax.Array, mask: jax.Array) -> dict:
+    """arrays (T, B, ...) with values (B, ...) written at row t (B,) of the episodes where mask (B,)."""
+    rows = jnp.where(mask, t, next(iter(arrays.values())).shape[0]) if arrays else t
+    cols = jnp.arange(t.shape[0])
+    return {k: a.at[rows, cols].set(values[k].astype(a.dtype), mode="drop") for k, a in arrays.items()}
 
 
 def _build(cfg, spec: RolloutSpec):
@@ -475,12 +502,16 @@ def _build(cfg, spec: RolloutSpec):
     pol = _Policies(cfg, env, spec)
     branches = (pol.model, pol.random, pol.forward, pol.expert)
     max_move = cfg.env.agent.max_move_steps
+    walk_start = jax.vmap(env.walk_start)
+    walk_action = jax.vmap(lambda w: env.walk_action(w, max_move))
+    walking = jax.vmap(env.walking)
 
-    def run(params, batch: EvalBatch, tables, policy_id, discrete, limit, key):
+    def run(params, batch: EvalBatch, tables, policy_id, discrete, limit, key, quorum):
         b = batch.valid.shape[0]
         policy_id = jnp.asarray(policy_id, jnp.int32)
         discrete = jnp.asarray(discrete, bool)
         limit = jnp.asarray(limit, jnp.int32)
+        quorum = jnp.asarray(quorum, jnp.float32)
         k_reset, k_loop = jax.random.split(key)
         st = jax.vmap(env.reset)(jax.random.split(k_reset, b), batch.episode)
         st = st._replace(done=st.done | ~batch.valid)          # padding rows never move
@@ -490,9 +521,12 @@ def _build(cfg, spec: RolloutSpec):
         ps = PolicyState(agent=M.init_agent_state(cfg.model, b), text=text, expert_idx=jnp.zeros((b,), jnp.int32),
                          blocked=jnp.zeros((b,), bool), visited=visited, pred_object=jnp.full((b,), -1, jnp.int32),
                          stopped=jnp.zeros((b,), bool))
+        zeros_b = jnp.zeros((b,), jnp.int32)
+        t0 = jnp.zeros((b,), jnp.int32)
+        keys0 = jax.random.split(k_loop, b)
         # per-step model outputs (pictures): the other branches return zeros of the same shapes
-        rec_shape = jax.eval_shape(lambda p, s, e, bt, tb, k: pol.model(p, s, e, bt, tb, k, 0, discrete)[2],
-                                   params, ps, st, batch, tables, k_loop) if spec.record else {}
+        rec_shape = jax.eval_shape(lambda p, s, e, bt, tb, k: pol.model(p, s, e, bt, tb, k, t0, discrete)[2],
+                                   params, ps, st, batch, tables, keys0) if spec.record else {}
 
         def pad_record(fn):
             def wrapped(*a):
@@ -500,33 +534,78 @@ def _build(cfg, spec: RolloutSpec):
                 return ps2, act, rec if rec else _zeros_like_shapes(rec_shape)
             return wrapped
 
-        wrapped = [pad_record(f) for f in branches] + [pad_record(pol.idle)]
-        idle_id = len(branches)
+        wrapped = [pad_record(f) for f in branches]
+        h = spec.max_hops
+        trace_shape = {"pose": ((3,), jnp.float32), "active": ((), bool), "stop": ((), bool),
+                       "hops": ((h, 2), jnp.float32), "hop_mask": ((h,), bool)}
+        trace0 = {k: jnp.zeros((spec.max_steps, b) + shp, dt) for k, (shp, dt) in trace_shape.items()}
+        records0 = {k: jnp.zeros((spec.max_steps,) + r.shape, r.dtype) for k, r in rec_shape.items()}
+        no_hops = jnp.zeros((b, h, 2), jnp.float32), jnp.zeros((b, h), bool)
+        c0 = _Loop(walk=walk_start(st, *no_hops), ps=ps, pending=jnp.zeros((b,), bool),
+                   pend_stop=jnp.zeros((b,), bool), pend_final=jnp.zeros((b,), bool), t=t0, trace=trace0,
+                   records=records0, rounds=jnp.int32(0), iterations=jnp.int32(0))
 
-        def step(carry, t):
-            st, ps, key = carry
-            key, k = jax.random.split(key)
-            active = ~st.done & batch.valid
-            # once every episode has ended the remaining steps run the (free) idle branch
-            branch = jnp.where(jnp.any(active), policy_id, idle_id)
-            ps2, act, rec = jax.lax.switch(branch, wrapped, params, ps, st, batch, tables, k, t, discrete)
-            st2, blocked, consumed = jax.lax.cond(discrete, lambda: _execute_discrete(env, st, act, batch),
-                                                  lambda: _execute_continuous(env, st, act, max_move))
-            stop_now = active & ~st2.done & (act.stop | (t >= limit - 1))
-            st2 = st2._replace(done=st2.done | stop_now, step_count=st2.step_count + stop_now.astype(jnp.int32))
-            cur, _ = _nearest_vp(batch, st2.pose[:, :2])
-            here = jnp.arange(batch.viewpoints.shape[1])[None] == cur[:, None]
-            ps2 = ps2._replace(blocked=blocked, visited=ps2.visited | (here & discrete),
-                               expert_idx=ps2.expert_idx + consumed,
-                               pred_object=jnp.where(active, act.pred_object, ps.pred_object),
-                               stopped=ps2.stopped | stop_now)
+        def plan(c: _Loop) -> _Loop:
+            """A planning round: every running episode whose last step is concluded decides its next one."""
+            st = c.walk.state
+            need = ~st.done & batch.valid & ~c.pending
+            keys = jax.vmap(jax.random.fold_in)(keys0, c.t)
+            ps2, act, rec = jax.lax.switch(policy_id, wrapped, params, c.ps, st, batch, tables, keys, c.t, discrete)
+            hop_mask = act.hop_mask & ~act.stop[:, None] & need[:, None]
+            act = act._replace(hop_mask=hop_mask)
+
+            def teleport():
+                s2, consumed = _execute_discrete(env, st, act, batch)
+                return c.walk._replace(state=s2, going=jnp.zeros((b,), bool), blocked=jnp.zeros((b,), bool),
+                                       consumed=consumed)
+
+            walk = jax.lax.cond(discrete, teleport, lambda: _select(need, walk_start(st, act.hops, hop_mask),
+                                                                   c.walk))
+            ps2 = _select(need, ps2._replace(pred_object=act.pred_object), c.ps)
+            trace = _write_step(c.trace, {"pose": st.pose, "active": need, "stop": act.stop & need,
+                                          "hops": act.hops, "hop_mask": hop_mask}, c.t, need)
+            records = _write_step(c.records, rec, c.t, need)
             if spec.log_steps:
-                jax.debug.callback(_log_step, t, active.sum(), st2.step_count.max())
-            trace = {"pose": st.pose, "active": active, "stop": act.stop & active, "hops": act.hops,
-                     "hop_mask": act.hop_mask & active[:, None]}
-            return (st2, ps2, key), (trace, rec)
+                jax.debug.callback(_log_round, c.rounds, need.sum(), (~st.done & batch.valid).sum(),
+                                   jnp.max(jnp.where(need, c.t, -1)), st.step_count.max())
+            return c._replace(walk=walk, ps=ps2, pending=c.pending | need,
+                              pend_stop=jnp.where(need, act.stop, c.pend_stop),
+                              pend_final=jnp.where(need, c.t >= limit - 1, c.pend_final),
+                              t=c.t + need.astype(jnp.int32), trace=trace, records=records, rounds=c.rounds + 1)
 
-        (st, ps, _), (trace, records) = jax.lax.scan(step, (st, ps, k_loop), jnp.arange(spec.max_steps))
+        def conclude(c: _Loop) -> _Loop:
+            """Episodes whose step's walk is over: STOP (the policy's, or the step limit's) and the policy state
+            that the walk's outcome feeds (blocked, expert progress, visited viewpoints)."""
+            w, ps = c.walk, c.ps
+            st = w.state
+            fin = c.pending & ~walking(w)
+            stop_now = fin & ~st.done & (c.pend_stop | c.pend_final)
+            st = st._replace(done=st.done | stop_now, step_count=st.step_count + stop_now.astype(jnp.int32))
+            cur, _ = _nearest_vp(batch, st.pose[:, :2])
+            here = jnp.arange(batch.viewpoints.shape[1])[None] == cur[:, None]
+            ps = ps._replace(blocked=jnp.where(fin, w.blocked, ps.blocked),
+                             visited=ps.visited | (here & discrete & fin[:, None]),
+                             expert_idx=ps.expert_idx + jnp.where(fin, w.consumed, 0), stopped=ps.stopped | stop_now)
+            return c._replace(walk=w._replace(state=st), ps=ps, pending=c.pending & ~fin)
+
+        def iteration(c: _Loop) -> _Loop:
+            running = ~c.walk.state.done & batch.valid
+            waiting = running & ~c.pending
+            on = walking(c.walk)
+            n_run = running.sum()
+            # plan once enough of the running episodes wait (quorum 1: all of them, i.e. lock-step planning steps);
+            # always when none walks, else nothing could move
+            go_plan = waiting.any() & ((waiting.sum() >= quorum * n_run) | ~on.any())
+            c = jax.lax.cond(go_plan, plan, lambda c: c, c)
+            on = walking(c.walk)
+            walk = jax.lax.cond(on.any(), lambda w: _select(on, walk_action(w), w), lambda w: w, c.walk)
+            return conclude(c._replace(walk=walk, iterations=c.iterations + 1))
+
+        # every iteration plans for some episode or moves every walking one: a finite bound, for safety only
+        bound = b * spec.max_steps + env.cfg.max_episode_steps + 2
+        c = jax.lax.while_loop(lambda c: jnp.any(~c.walk.state.done & batch.valid) & (c.iterations < bound),
+                               iteration, c0)
+        st, ps, trace = c.walk.state, c.ps, c.trace
 
         traj = st.path[..., :2]
         mask = st.path_mask
@@ -542,30 +621,32 @@ def _build(cfg, spec: RolloutSpec):
                                        batch.shortest)
         metrics = dict(nav)
         metrics.update({"rev_sr": rev["sr"], "rev_spl": rev["spl"], "rgs": rev["rgs"], "rgspl": rev["rgspl"]})
-        stopped = ps.stopped
-        return RolloutOutput(metrics=metrics, path=st.path, path_len=st.path_len,
-                             planning_steps=trace["active"].sum(0).astype(jnp.int32), actions=st.step_count,
-                             pred_object=ps.pred_object, final_vp=final_vp, stopped=stopped, trace=trace,
-                             records=records if spec.record else {})
+        return RolloutOutput(metrics=metrics, path=st.path, path_len=st.path_len, planning_steps=c.t,
+                             actions=st.step_count, pred_object=ps.pred_object, final_vp=final_vp,
+                             stopped=ps.stopped, trace=trace, records=c.records if spec.record else {},
+                             rounds=c.rounds, iterations=c.iterations)
 
     return jax.jit(run)
 
 
 _PROGRAMS: dict = {}
-_STEP_LOG = {"start": 0.0, "on": True}   # the running batch's host clock and whether its steps are told
+_STEP_LOG = {"start": 0.0, "on": True, "last": -1e9}   # the running batch's host clock, whether it is told, last line
+LOG_EVERY_S = 5.0                                        # seconds between two step-log lines of a batch
 
 
-def _log_step(t, running, actions):
-    if _STEP_LOG["on"] and running > 0:
-        print(f"  eval planning step {int(t) + 1}: {int(running)} episodes were running, busiest at "
-              f"{int(actions)} low-level actions, {time.perf_counter() - _STEP_LOG['start']:.1f} s into the batch",
-              flush=True)
+def _log_round(r, planned, running, step, actions):
+    now = time.perf_counter()
+    if _STEP_LOG["on"] and running > 0 and (r == 0 or now - _STEP_LOG["last"] >= LOG_EVERY_S):
+        _STEP_LOG["last"] = now
+        print(f"  eval planning round {int(r) + 1}: {int(planned)} of {int(running)} running episodes planned "
+              f"(their step {int(step) + 1} at most), busiest at {int(actions)} low-level actions, "
+              f"{now - _STEP_LOG['start']:.1f} s into the batch", flush=True)
 
 
 def rollout_fn(cfg, spec: RolloutSpec):
     """The jitted rollout program for (cfg.env, cfg.model, cfg.data, spec), cached so that every policy, family
     and batch of the same shapes reuses one compiled program:
-        fn(params, batch: EvalBatch, tables (HouseTables or None), policy_id, discrete, step_limit, key)
+        fn(params, batch: EvalBatch, tables (HouseTables or None), policy_id, discrete, step_limit, key, quorum)
             -> RolloutOutput
     tables are read only when cfg.model.external_waypoints (pass None otherwise)."""
     key = (cfg.env, cfg.model, cfg.data, spec)
@@ -586,14 +667,18 @@ def family_metrics(family: str, metrics: dict) -> dict:
 
 
 def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: RolloutSpec, sizes: Sizes,
-                tokenize, tables=None, key=None, progress=None, limit: int | None = None, log_steps: bool = True
-                ) -> list[tuple[list[HostEpisode], Any]]:
+                tokenize, tables=None, key=None, progress=None, limit: int | None = None, log_steps: bool = True,
+                quorum: float | None = None) -> list[tuple[list[HostEpisode], Any]]:
     """Run every episode (one family) in batches of cfg.eval.batch_size through the compiled program.
     tokenize(texts, max_len) -> (ids, mask) numpy; limit: planning-step limit (default the family's; a traced
     argument, so any value runs the same program); log_steps: False silences a spec.log_steps program's lines
-    (a warm-up). -> [(episodes of the batch, RolloutOutput as numpy)]."""
+    (a warm-up); quorum: the planning schedule (default cfg.eval.plan_quorum; traced, so any value runs the same
+    program). -> [(episodes of the batch, RolloutOutput as numpy)]."""
     if policy not in POLICY_ID:
         raise ValueError(f"policy = {policy!r}: expected one of {POLICIES}")
+    quorum = cfg.eval.plan_quorum if quorum is None else quorum
+    if not 0.0 <= quorum <= 1.0:
+        raise ValueError(f"eval.plan_quorum = {quorum}: expected a fraction in [0, 1]")
     fams = {e.family for e in episodes}
     if len(fams) != 1:
         raise ValueError(f"episodes: expected one family per call, got {sorted(fams)}")
@@ -609,9 +694,15 @@ def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: Rol
         chunk = episodes[i:i + bs]
         ids, mask = tokenize([e.instruction for e in chunk], sizes.token_len)
         batch = stack_batch(chunk, ids, mask, sizes, bs)
-        _STEP_LOG.update(start=time.perf_counter(), on=log_steps)
-        res = fn(params, batch, tables, POLICY_ID[policy], fam in DISCRETE_FAMILIES, limit, jax.random.fold_in(key, i))
+        _STEP_LOG.update(start=time.perf_counter(), on=log_steps, last=-1e9)
+        res = fn(params, batch, tables, POLICY_ID[policy], fam in DISCRETE_FAMILIES, limit, jax.random.fold_in(key, i),
+                 quorum)
         out.append((chunk, jax.tree_util.tree_map(np.asarray, res)))
+        if spec.log_steps and log_steps:
+            r = out[-1][1]
+            print(f"  eval batch {i // bs + 1}: {len(chunk)} episodes, {int(r.rounds)} planning rounds, "
+                  f"{int(r.iterations)} loop iterations (busiest episode {int(r.actions.max())} low-level actions), "
+                  f"{time.perf_counter() - _STEP_LOG['start']:.1f} s", flush=True)
         if progress is not None:
             progress(len(chunk))
     return out

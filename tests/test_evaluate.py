@@ -279,29 +279,61 @@ def test_warm_up_compiles_the_program_evaluate_uses(runs, root, prep):
     assert (out.planning_steps[:len(eps)] == 1).all() and not out.trace["active"][1:].any()
 
 
-def test_step_log_reports_each_planning_step_and_changes_nothing(prep, params, capsys):
-    """eval.log_steps prints, from inside the compiled rollout, one line per planning step in which some episode
-    was running, with the episodes running and the busiest episode's actions; the results are those of the plain
-    program."""
+def test_step_log_reports_planning_rounds_and_changes_nothing(prep, params, capsys, monkeypatch):
+    """eval.log_steps prints, from inside the compiled rollout, a line per planning round in which some episode was
+    running (at most one every LOG_EVERY_S seconds: 0 here, so every round), with the episodes planned and running
+    and the busiest episode's actions; the results are those of the plain program."""
     cfg = apply_overrides(CFG, ["eval.log_steps=true"])
     spec = R.rollout_spec(cfg, record=True)
     assert spec == prep.spec._replace(log_steps=True)
     eps = EV._family_episodes(CFG, prep, "SynR2R-CE")[:3]
     tokenize = EV.make_tokenizer(CFG)
     run = lambda c, sp: R.run_batches(c, params, eps, "expert", sp, prep.sizes, tokenize, prep.tables,
-                                      limit=2)[0][1]
+                                      limit=2, quorum=1.0)[0][1]
     plain = run(CFG, prep.spec)
+    monkeypatch.setattr(R, "LOG_EVERY_S", 0.0)
     capsys.readouterr()
     logged = run(cfg, spec)
     jax.effects_barrier()
-    lines = [ln for ln in capsys.readouterr().out.splitlines() if "eval planning step" in ln]
-    # steps after every episode ended are not told
-    assert len(lines) == plain.trace["active"][:, :len(eps)].any(1).sum() == 2
-    assert lines[0].startswith("  eval planning step 1: 3 episodes were running, busiest at ")
-    assert f"busiest at {int(plain.actions.max())} low-level actions" in lines[-1]
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "eval planning round" in ln]
+    # lock-step (quorum 1): a round per planning step in which some episode ran
+    assert len(lines) == int(plain.rounds) == plain.trace["active"][:, :len(eps)].any(1).sum() == 2
+    assert lines[0].startswith("  eval planning round 1: 3 of 3 running episodes planned (their step 1 at most)")
+    assert lines[-1].startswith("  eval planning round 2: ") and "(their step 2 at most)" in lines[-1]
     assert lines[-1].endswith(" s into the batch")
     for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(logged)):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("policy,family", [("model", "SynR2R-CE"), ("random", "SynR2R-CE"),
+                                           ("expert", "SynRxR-CE"), ("random", "SynREVERIE")])
+def test_planning_schedule_changes_no_episode(prep, params, policy, family):
+    """Every plan_quorum gives each episode the same trajectory, decisions and metrics (episodes depend only on
+    their own state, key and step); lock-step (1) takes the fewest planning rounds, planning whenever a walk ends
+    (0) the fewest loop iterations; padding rows never plan."""
+    eps = EV._family_episodes(CFG, prep, family)[:CFG.eval.batch_size - 1]
+    tokenize = EV.make_tokenizer(CFG)
+    outs = {q: R.run_batches(CFG, params, eps, policy, prep.spec, prep.sizes, tokenize, prep.tables, quorum=q)[0][1]
+            for q in (1.0, 0.5, 0.0)}
+    ref = outs[1.0]
+    for q, out in outs.items():
+        for name in ("path", "path_len", "actions", "planning_steps", "stopped", "pred_object", "final_vp"):
+            np.testing.assert_array_equal(getattr(out, name), getattr(ref, name), err_msg=f"{name}, quorum {q}")
+        for k, v in ref.metrics.items():
+            np.testing.assert_array_equal(out.metrics[k], v, err_msg=f"{k}, quorum {q}")
+        for k, v in ref.trace.items():
+            np.testing.assert_array_equal(out.trace[k], v, err_msg=f"trace {k}, quorum {q}")
+        for k, v in ref.records.items():
+            np.testing.assert_array_equal(out.records[k], v, err_msg=f"records {k}, quorum {q}")
+        assert not out.trace["active"][:, len(eps):].any() and (out.planning_steps[len(eps):] == 0).all()
+    # an episode never waits at quorum 0, so no schedule takes fewer iterations (an intermediate quorum may take
+    # more than lock-step: an episode that waited for a quorum may walk on alone after the rest ended)
+    assert all(outs[0.0].iterations <= o.iterations for o in outs.values())
+    assert all(outs[1.0].rounds <= o.rounds for o in outs.values())
+    # lock-step rounds are the planning steps of the batch's longest-running episode
+    assert outs[1.0].rounds == ref.planning_steps.max()
+    if family != "SynREVERIE":        # continuous: some episode walked, so iterations exceed rounds
+        assert outs[1.0].iterations > outs[1.0].rounds
 
 
 def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):

@@ -37,8 +37,15 @@ class EvalConfig:
     # evaluation of a training run draws into {run}/pictures; N > 0 compiles that evaluation with record=True
     # (its per-step outputs kept), so the strips cost no second program, which matters where compiling is slow
     pictures: int = 0
-    # one printed line per planning step of every batch (seconds since the batch began, episodes still running,
-    # low-level actions of the busiest episode), from inside the compiled rollout: shows where a long evaluation's
-    # time goes and how far a cut one got (continuous mode on a GPU, where MJX physics is latency bound); it
-    # compiles a program of its own
+    # printed lines from inside the compiled rollout, one per planning round at most every rollout.LOG_EVERY_S
+    # seconds (seconds since the batch began, episodes planned and running, low-level actions of the busiest
+    # episode): shows where a long evaluation's time goes and how far a cut one got (continuous mode on a GPU,
+    # where MJX physics is latency bound); it compiles a program of its own
     log_steps: bool = False
+    # planning schedule of a batch (experiments.rollout): a planning round runs once this fraction of the running
+    # episodes waits for its next step. 0: whenever some episode's walk has ended, so no episode ever waits and the
+    # batch takes as many loop iterations as its busiest episode needs (the fewest possible); 1: lock-step planning
+    # steps, each as long as the batch's longest walk, but the fewest planning rounds (each runs the policy on the
+    # whole batch). Values between can be worse than both (an episode that waited for the quorum may walk on alone
+    # after the rest ended). Results per episode are the same for every value (tested).
+    plan_quorum: float = 0.0
