@@ -6,6 +6,9 @@
 # physics and panoramic rendering at the pretraining batch (`bench env`). Each benchmark writes its JSON to $OUT
 # and is cut at its share of LIMIT, so one that overruns costs only its own figures.
 #   LIMIT (s, default 540); NO_INSTALL (unset) to try it on a CPU; CONFIG (paper).
+#   BENCHES (default "perception upsample env"): which to run; "schedule" (not in the default: it takes a call of
+#          its own) runs `bench schedule` on one batch of 32 val_unseen episodes of reduced `paper` houses (built on
+#          the host CPU first) with the untrained model, lock-step planning against quorum 0 (eval.plan_quorum).
 set -u
 T0=$(date +%s)
 LIMIT=${LIMIT:-540}
@@ -24,8 +27,17 @@ bench() {  # share-of-LIMIT (percent), name, args...
   timeout "$budget" python3 -m experiments.bench "$name" --config "$CONFIG" --out "$OUT/bench_$name.json" "$@" 2>&1 \
     | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/bench_$name.log"
 }
-bench 60 perception --batch 12 --conv-impls im2col,lax --variants ${VARIANTS:-full,trunk_only,no_waypoint}
-bench 10 upsample --batch 12
-bench 30 env --batch 12,1024 --houses 2 --actions 10 --repeats 2 --ref-max-rays 0 --loop-max-batch 0 \
+BENCHES=${BENCHES:-perception upsample env}
+on() { case " $BENCHES " in *" $1 "*) return 0;; esac; return 1; }
+on perception && bench 60 perception --batch 12 --conv-impls im2col,lax --variants ${VARIANTS:-full,trunk_only,no_waypoint}
+on upsample && bench 10 upsample --batch 12
+on env && bench 30 env --batch 12,1024 --houses 2 --actions 10 --repeats 2 --ref-max-rays 0 --loop-max-batch 0 \
   --set env.agent.solver_iterations=2
+if on schedule; then
+  S="--set data.train_houses=1 --set data.val_unseen_houses=2 --set data.test_unseen_houses=1"
+  JAX_PLATFORMS=cpu python3 -m experiments.build_dataset --config "$CONFIG" $S --out data/bench --workers 16 \
+    > "$OUT/build_bench.log" 2>&1 || { tail -20 "$OUT/build_bench.log"; exit 1; }
+  bench 100 schedule $S --set eval.batch_size=32 --set env.agent.solver_iterations=2 --data "data/bench/$CONFIG" \
+    --policies model --quorums 1,0
+fi
 echo "script done at $(( $(date +%s) - T0 )) s"
