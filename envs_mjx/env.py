@@ -32,6 +32,7 @@ from .scene_types import Scene, slot_types
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 _FAR = 1.0e6
+DISCRETE_SAME = 0.5     # metres: a discrete hop this close to the current viewpoint stays (graph merge radius)
 
 
 class EpisodeArrays(NamedTuple):
@@ -357,6 +358,31 @@ class NavEnv:
         w = jax.lax.while_loop(self.walking, lambda w: self.walk_action(w, max_steps),
                                self.walk_start(state, hops_xy, hop_mask))
         return w.state, dict(blocked=w.blocked, consumed=w.consumed, num_actions=w.actions)
+
+    def teleport_hops(self, state: State, hops_xy: jax.Array, hop_mask: jax.Array, viewpoints: jax.Array,
+                      vp_mask: jax.Array, adjacency: jax.Array):
+        """Discrete mode: teleport hop by hop along navigation-graph edges, as a discrete simulator offers only
+        the navigable neighbours: a hop to (within DISCRETE_SAME of) the viewpoint the agent stands on is a no-op,
+        any other hop moves to the neighbour of the current viewpoint nearest to the hop position (facing along
+        the move). hops_xy (H, 2), hop_mask (H,); the house's viewpoints (V, 2), vp_mask (V,), adjacency (V, V).
+        -> (state, consumed () hops executed, i.e. masked in and before the episode's end)."""
+        hops_xy = jnp.asarray(hops_xy, jnp.float32)
+        others = jnp.arange(viewpoints.shape[0])
+
+        def body(i, c):
+            s, consumed = c
+            cur = jnp.argmin(jnp.where(vp_mask, jnp.linalg.norm(viewpoints - s.pose[:2], axis=-1), jnp.inf))
+            nb = adjacency[cur] & vp_mask & (others != cur)
+            d = jnp.linalg.norm(viewpoints - hops_xy[i], axis=-1)
+            xy = viewpoints[jnp.argmin(jnp.where(nb, d, jnp.inf))]
+            on = hop_mask[i] & ~s.done
+            go = on & (d[cur] > DISCRETE_SAME) & nb.any()
+            delta = xy - s.pose[:2]
+            moved = self.teleport(s, xy, jnp.arctan2(delta[1], delta[0]))
+            s = jax.tree_util.tree_map(lambda new, old: jnp.where(go, new, old), moved, s)
+            return s, consumed + on.astype(jnp.int32)
+
+        return jax.lax.fori_loop(0, hops_xy.shape[0], body, (state, jnp.int32(0)))
 
     def geodesic_to_goal(self, state: State, xy: jax.Array | None = None) -> jax.Array:
         """Geodesic metres from `xy` (..., 2) (default: the agent) to the episode goal (navgraph field)."""

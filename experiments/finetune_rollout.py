@@ -10,7 +10,7 @@ Rollout of B episodes for up to T planning steps, one `lax.scan`:
     label  = expert(graph, geodesic field)                        online expert over the agent's own graph
     node   = label (teacher forcing) | sample(softmax(s_final))  (student forcing)
     loss  += CE(s_final, label) on the steps where the episode is still running
-    state  = execute(state, node)                                 graph hops via env.walk_hops / env.teleport
+    state  = execute(state, node)                                 graph hops via env.walk_hops / env.teleport_hops
 
 Teacher and student rollouts are the two halves of one batch of 2B (the same B episodes twice, a per-row
 `teacher` flag), so one compiled scan body serves both; the loss is
@@ -135,8 +135,6 @@ def expert_node(graph: GraphMemory, allowed: jax.Array, episode: EpisodeArrays, 
 
 
 # --------------------------------------------------------------------------------------------- execution
-DISCRETE_SAME = 0.5      # metres: a discrete hop this close to the current viewpoint stays (graph merge radius)
-
 
 def stop_episodes(env: NavEnv, state: State, stop: jax.Array) -> State:
     """What `env.step(state, STOP)` does (one action counted, done set), without its physics branch, which a
@@ -152,39 +150,12 @@ def _walk(env: NavEnv, state: State, hops_xy, hop_ok, max_move_steps: int) -> St
     return jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None))(state, hops_xy, hop_ok, max_move_steps)[0]
 
 
-def _teleport_along(env: NavEnv, state: State, hops_xy, hop_ok, viewpoints, vp_mask, adjacency) -> State:
-    """Discrete: a navigation-graph simulator offers only the navigable neighbours, so each hop moves to the
-    neighbour of the current viewpoint nearest the hop position; a hop within DISCRETE_SAME of the current viewpoint
-    is a no-op. viewpoints (B, V, 2), vp_mask (B, V), adjacency (B, V, V)."""
-    tele = jax.vmap(env.teleport)
-
-    def nearest(xy):
-        d = jnp.where(vp_mask, jnp.linalg.norm(viewpoints - xy[:, None], axis=-1), jnp.inf)
-        return jnp.argmin(d, -1)
-
-    def body(i, s):
-        cur = nearest(s.pose[:, :2])
-        nb = jnp.take_along_axis(adjacency, cur[:, None, None], 1)[:, 0] & vp_mask
-        nb = nb & (jnp.arange(nb.shape[1])[None] != cur[:, None])
-        d = jnp.linalg.norm(viewpoints - hops_xy[:, i][:, None], axis=-1)
-        v = jnp.argmin(jnp.where(nb, d, jnp.inf), -1)
-        xy = jnp.take_along_axis(viewpoints, v[:, None, None], 1)[:, 0]
-        here = jnp.take_along_axis(d, cur[:, None], 1)[:, 0] <= DISCRETE_SAME
-        go = hop_ok[:, i] & ~s.done & ~here & nb.any(-1)
-        delta = xy - s.pose[:, :2]
-        moved = tele(s, xy, jnp.arctan2(delta[:, 1], delta[:, 0]))
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), a, b),
-                                      moved, s)
-
-    return jax.lax.fori_loop(0, hops_xy.shape[1], body, state)
-
-
 def execute(env: NavEnv, state: State, out: StepOutput, node_pos: jax.Array, max_hops: int, *, viewpoints=None,
             vp_mask=None, adjacency=None) -> State:
     """Carry out `model.act`'s decision for a batch, with the evaluation rollout's rules (experiments.rollout):
     STOP ends the episode; otherwise the first `max_hops` hops of out.path (graph positions node_pos (B, N, 2))
-    are walked with env.move_to (continuous) or teleported along navigation-graph edges (discrete: needs the
-    episode's viewpoints (B, V, 2), vp_mask and adjacency)."""
+    are walked with env.walk_hops (continuous) or teleported along navigation-graph edges with env.teleport_hops
+    (discrete: needs the episode's viewpoints (B, V, 2), vp_mask and adjacency)."""
     node_pos = jax.lax.stop_gradient(node_pos)
     h = min(max_hops, out.path.shape[1])
     nodes = out.path[:, :h]
@@ -195,7 +166,7 @@ def execute(env: NavEnv, state: State, out: StepOutput, node_pos: jax.Array, max
     else:
         if viewpoints is None or vp_mask is None or adjacency is None:
             raise ValueError("discrete mode needs the episodes' viewpoints, vp_mask and adjacency")
-        state = _teleport_along(env, state, hops_xy, hop_ok, viewpoints, vp_mask, adjacency)
+        state = jax.vmap(env.teleport_hops)(state, hops_xy, hop_ok, viewpoints, vp_mask, adjacency)[0]
     return stop_episodes(env, state, out.stop)
 
 

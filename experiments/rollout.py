@@ -81,7 +81,6 @@ TABLE_METRICS = {"SynR2R-CE": ("ne", "osr", "sr", "spl", "ndtw", "sdtw"),
                  "SynRxR-CE": ("ne", "osr", "sr", "spl", "ndtw", "sdtw"),
                  "SynREVERIE": ("sr", "spl", "rgs", "rgspl")}
 FORWARD_CONE = math.pi / 3          # discrete forward baseline: neighbours within +-60 deg count as ahead
-DISCRETE_SAME = 0.5                 # metres: a discrete hop this close to the current viewpoint stays (graph merge radius)
 FORWARD_AIM = 1000.0                # metres: sliding along a wall never moves the bearing of so far a point by a turn
 
 
@@ -438,30 +437,9 @@ def _select(mask, new, old):
 
 
 def _execute_discrete(env: NavEnv, st: State, act: Action, batch: EvalBatch):
-    """Teleport hop by hop along navigation-graph edges, as a discrete simulator offers only the navigable
-    neighbours: a hop to (within DISCRETE_SAME of) the viewpoint the agent stands on is a no-op, any other hop
-    moves to the neighbour of the current viewpoint nearest to the hop position.
-    -> (state, consumed (B,) hops executed)."""
-    h = act.hops.shape[1]
-    tele = jax.vmap(env.teleport)
-
-    def body(i, c):
-        s, consumed = c
-        cur, _ = _nearest_vp(batch, s.pose[:, :2])
-        nb = jnp.take_along_axis(batch.adjacency, cur[:, None, None], 1)[:, 0] & batch.vp_mask
-        nb = nb & (jnp.arange(nb.shape[1])[None] != cur[:, None])
-        d = jnp.linalg.norm(batch.viewpoints - act.hops[:, i][:, None], axis=-1)
-        v = jnp.argmin(jnp.where(nb, d, jnp.inf), -1)
-        xy = jnp.take_along_axis(batch.viewpoints, v[:, None, None], 1)[:, 0]
-        here = jnp.take_along_axis(d, cur[:, None], 1)[:, 0] <= DISCRETE_SAME
-        on = act.hop_mask[:, i] & ~act.stop & ~s.done
-        go = on & ~here & nb.any(-1)
-        delta = xy - s.pose[:, :2]
-        yaw = jnp.where(go, jnp.arctan2(delta[:, 1], delta[:, 0]), s.pose[:, 2])
-        return _select(go, tele(s, xy, yaw), s), consumed + on.astype(jnp.int32)
-
-    b = st.pose.shape[0]
-    return jax.lax.fori_loop(0, h, body, (st, jnp.zeros((b,), jnp.int32)))
+    """Teleport along navigation-graph edges (env.teleport_hops). -> (state, consumed (B,) hops executed)."""
+    return jax.vmap(env.teleport_hops)(st, act.hops, act.hop_mask & ~act.stop[:, None], batch.viewpoints,
+                                       batch.vp_mask, batch.adjacency)
 
 
 def _bcast(mask, x):
@@ -521,7 +499,6 @@ def _build(cfg, spec: RolloutSpec):
         ps = PolicyState(agent=M.init_agent_state(cfg.model, b), text=text, expert_idx=jnp.zeros((b,), jnp.int32),
                          blocked=jnp.zeros((b,), bool), visited=visited, pred_object=jnp.full((b,), -1, jnp.int32),
                          stopped=jnp.zeros((b,), bool))
-        zeros_b = jnp.zeros((b,), jnp.int32)
         t0 = jnp.zeros((b,), jnp.int32)
         keys0 = jax.random.split(k_loop, b)
         # per-step model outputs (pictures): the other branches return zeros of the same shapes
