@@ -57,6 +57,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.configs import add_config_arguments
+
 SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], dict]]] = {}
 
 
@@ -93,9 +95,7 @@ def _write_out(out: dict, path: str | None, announce: bool = True):
 
 # ----------------------------------------------------------------------------------------- env
 def _env_arguments(p: argparse.ArgumentParser):
-    p.add_argument("--config", default="tiny", help="config preset whose env section (houses, agent) is used")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. env.agent.solver_iterations=2")
+    add_config_arguments(p, what="config preset whose env section (houses, agent) is used")
     p.add_argument("--batch", default="1,8,64", help="comma-separated batch sizes")
     p.add_argument("--views", type=int, default=12)
     p.add_argument("--hw", type=int, default=64, help="height = width of every view")
@@ -227,8 +227,7 @@ register("env", _env_arguments, _run_env)
 
 # ---------------------------------------------------------------------------------------- walk
 def _walk_arguments(p: argparse.ArgumentParser):
-    p.add_argument("--config", default="tiny", help="config preset whose env section (houses, agent) is used")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(p, what="config preset whose env section (houses, agent) is used")
     p.add_argument("--batch", type=int, default=16, help="episodes walking at once")
     p.add_argument("--hops", type=int, default=8, help="hops per walk (train.max_hops is 8)")
     p.add_argument("--houses", type=int, default=4, help="distinct generated houses, cycled over the batch")
@@ -309,8 +308,7 @@ register("walk", _walk_arguments, _run_walk)
 
 # ---------------------------------------------------------------------------------------- schedule
 def _schedule_arguments(p: argparse.ArgumentParser):
-    p.add_argument("--config", default="tiny")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(p)
     p.add_argument("--data", default=None, help="dataset folder (default: train.data_root/NAME, built if missing)")
     p.add_argument("--split", default="val_unseen")
     p.add_argument("--family", default="r2r", help="r2r or rxr (continuous mode; discrete mode never walks)")
@@ -388,8 +386,7 @@ register("schedule", _schedule_arguments, _run_schedule)
 
 # ---------------------------------------------------------------------------------------- optim
 def _optim_arguments(p: argparse.ArgumentParser):
-    p.add_argument("--config", default="tiny", help="config preset whose model's parameter tree is updated")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(p, what="config preset whose model's parameter tree is updated")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="bench_optim.json")
 
@@ -469,8 +466,7 @@ register("optim", _optim_arguments, _run_optim)
 
 # ---------------------------------------------------------------------------------------- upsample
 def _upsample_arguments(p: argparse.ArgumentParser):
-    p.add_argument("--config", default="tiny", help="config preset whose waypoint heatmap head is run")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(p, what="config preset whose waypoint heatmap head is run")
     p.add_argument("--batch", type=int, default=12, help="panoramas (the paper's pretraining batch is 12)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="bench_upsample.json")
@@ -525,8 +521,7 @@ PERCEPTION_VARIANTS = {"full": (), "trunk_only": ("object", "map", "waypoint", "
 
 
 def _perception_arguments(p: argparse.ArgumentParser):
-    p.add_argument("--config", default="tiny", help="config preset (model, and the env's panorama size)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(p, what="config preset (model, and the env's panorama size)")
     p.add_argument("--batch", type=int, default=12, help="panoramas (the paper's pretraining batch is 12)")
     p.add_argument("--variants", default=",".join(PERCEPTION_VARIANTS),
                    help=f"comma-separated, from {', '.join(PERCEPTION_VARIANTS)} (full is always run: the baseline)")

@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from .bench_train import _NO_POISON, _setup, _timed
+from .configs import add_config_arguments
 from .make_train import compile_timed
 
 __all__ = ["measure", "format_scaling", "main"]
@@ -117,8 +118,7 @@ def main(argv=None) -> int:
     from .configs import get_config
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="tiny")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(ap)
     ap.add_argument("--devices", default="1,2,4,8", help="device counts; those above the local count are skipped")
     ap.add_argument("--phase", default="pretrain,finetune")
     ap.add_argument("--mode", default="per_device,global")

@@ -28,6 +28,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from .configs import add_config_arguments
+
 __all__ = ["bench_pretrain", "bench_finetune", "format_table", "main"]
 
 
@@ -151,8 +153,7 @@ def main(argv=None) -> int:
     from .configs import get_config
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="tiny")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(ap)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--phase", default="pretrain,finetune",
                     help="comma-separated phases in the order to measure (pretrain, finetune; 'both' = both)")

@@ -37,7 +37,7 @@ from envs_mjx import episodes as E
 from envs_mjx import episodes_io as eio
 from envs_mjx import instructions as I
 from envs_mjx import targets as T
-from experiments.configs import Config, get_config, to_dict
+from experiments.configs import Config, add_config_arguments, get_config, to_dict
 
 ROOT = Path(__file__).resolve().parent.parent
 SOURCES = [ROOT / "envs_mjx" / f for f in ("scenes.py", "navgraph.py", "export.py", "episodes.py", "instructions.py",
@@ -446,8 +446,7 @@ def build(cfg: Config, out_root="data", workers: int | None = None, force: bool 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", required=True, help="preset name (experiments.configs)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(ap, default=None)
     ap.add_argument("--out", default="data", help="parent folder of data/NAME")
     ap.add_argument("--workers", type=int, default=None,
                     help="house-building processes (default: 1 for up to 12 houses, else min(2, CPU cores))")

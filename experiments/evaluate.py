@@ -38,6 +38,7 @@ from p3nav_jax import metrics as MT
 from p3nav_jax import model as M
 
 from . import rollout as R
+from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
 
 __all__ = ["evaluate_split", "evaluate", "format_tables", "load_episodes", "data_root", "aggregate_family",
@@ -443,14 +444,13 @@ def read_predictions(path) -> dict[str, dict]:
 # =============================================================================================== CLI
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", required=True, help="preset name (experiments.configs)")
+    add_config_arguments(ap, default=None)
     ap.add_argument("--checkpoint", default=None, help="checkpoint file or directory (latest); needed for --policy model")
     ap.add_argument("--split", default=None, help="split(s), comma-separated (default eval.split, val_unseen); "
                     "Table 1 shows every split evaluated")
     ap.add_argument("--family", default="all", help="r2r | rxr | reverie | all")
     ap.add_argument("--policy", default="model", help="model | random | forward | expert | baselines (the last three)"
                     " | all; comma-separated lists work too")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root)")
     ap.add_argument("--max-episodes", type=int, default=None, help="first N episodes per family (0 = all)")
     ap.add_argument("--out", default=None, help="output folder (default {eval.out_dir}/NAME/eval/SPLIT)")

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.configs import get_config
+from experiments.configs import add_config_arguments, get_config
 from p3nav_jax import optim
 from p3nav_jax.detection_metrics import bev_map_mar
 from p3nav_jax.object_decoder import boxes_to_bev5
@@ -201,8 +201,7 @@ def report_outputs(params, obs, tg, cfg) -> None:
 # -------------------------------------------------------------------------------------------- training
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="tiny")
-    ap.add_argument("--set", action="append", default=[], help="config override key=value (repeatable)")
+    add_config_arguments(ap)
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--samples", type=int, default=4)
     ap.add_argument("--lr", type=float, default=2e-3)

@@ -47,7 +47,7 @@ from p3nav_jax.checkpoint import (CheckpointError, latest_checkpoint, list_check
                                   save_checkpoint)
 
 from . import parallel
-from .configs import ConfigError, get_config, to_dict
+from .configs import ConfigError, add_config_arguments, get_config, to_dict
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
 __all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key"]
@@ -416,8 +416,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", required=True, help="preset name (experiments.configs)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(ap, default=None)
     ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the run directory "
                     "(a fresh start if there is none)")
     ap.add_argument("--out", default=None, help="run directory (default runs/NAME)")

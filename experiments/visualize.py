@@ -28,6 +28,7 @@ from envs_mjx.topdown import draw_topdown, save_png
 
 from . import evaluate as EV
 from . import rollout as R
+from .configs import add_config_arguments
 
 __all__ = ["episode_tiles", "render_episode", "write_records", "write_strip", "write_video", "main"]
 
@@ -317,8 +318,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True, help="checkpoint file or directory (latest)")
     ap.add_argument("--episode", required=True, help="episode_id in the family's split file")
-    ap.add_argument("--config", default="tiny", help="preset name (experiments.configs)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    add_config_arguments(ap)
     ap.add_argument("--family", default="r2r", help="r2r | rxr | reverie")
     ap.add_argument("--split", default=None, help="split (default eval.split)")
     ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root)")

@@ -17,7 +17,7 @@ from .train_config import TrainConfig
 from .eval_config import EvalConfig
 
 __all__ = ["Config", "ConfigError", "get_config", "register", "list_configs", "apply_overrides", "to_dict",
-           "from_dict", "valid_keys", "derive"]
+           "from_dict", "valid_keys", "derive", "add_config_arguments"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,17 @@ def get_config(name: str, overrides: list[str] | tuple[str, ...] = ()) -> Config
     if name not in _REGISTRY:
         raise ConfigError(f"unknown config {name!r}; available presets: {', '.join(list_configs())}")
     return apply_overrides(_REGISTRY[name](), overrides)
+
+
+def add_config_arguments(parser, default: str | None = "tiny", what: str = "preset name (experiments.configs)"):
+    """`--config NAME` (required when default is None) and the repeatable `--set KEY=VALUE`, the two options every
+    entry point reads as get_config(args.config, args.set)."""
+    if default is None:
+        parser.add_argument("--config", required=True, help=what)
+    else:
+        parser.add_argument("--config", default=default, help=f"{what} (default {default})")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override, repeatable (e.g. env.agent.solver_iterations=2)")
 
 
 def derive(base: Config, name: str, **sections) -> Config:
