@@ -326,9 +326,9 @@ def _run_schedule(args) -> dict:
     and a check that every quorum gave every episode the same path."""
     from experiments import evaluate as EV
     from experiments import rollout as R
-    from experiments.configs import apply_overrides, get_config
+    from experiments.configs import get_config
     from p3nav_jax import model as M
-    cfg = apply_overrides(get_config(args.config), args.set)
+    cfg = get_config(args.config, args.set)
     quorums = [float(q) for q in args.quorums.split(",") if q]
     policies = [p for p in args.policies.split(",") if p]
     if not quorums or not policies:

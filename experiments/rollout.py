@@ -436,12 +436,6 @@ def _select(mask, new, old):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(_bcast(mask, a), a, b), new, old)
 
 
-def _execute_discrete(env: NavEnv, st: State, act: Action, batch: EvalBatch):
-    """Teleport along navigation-graph edges (env.teleport_hops). -> (state, consumed (B,) hops executed)."""
-    return jax.vmap(env.teleport_hops)(st, act.hops, act.hop_mask & ~act.stop[:, None], batch.viewpoints,
-                                       batch.vp_mask, batch.adjacency)
-
-
 def _bcast(mask, x):
     return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
 
@@ -483,6 +477,7 @@ def _build(cfg, spec: RolloutSpec):
     walk_start = jax.vmap(env.walk_start)
     walk_action = jax.vmap(lambda w: env.walk_action(w, max_move))
     walking = jax.vmap(env.walking)
+    teleport_hops = jax.vmap(env.teleport_hops)
 
     def run(params, batch: EvalBatch, tables, policy_id, discrete, limit, key, quorum):
         b = batch.valid.shape[0]
@@ -529,10 +524,10 @@ def _build(cfg, spec: RolloutSpec):
             keys = jax.vmap(jax.random.fold_in)(keys0, c.t)
             ps2, act, rec = jax.lax.switch(policy_id, wrapped, params, c.ps, st, batch, tables, keys, c.t, discrete)
             hop_mask = act.hop_mask & ~act.stop[:, None] & need[:, None]
-            act = act._replace(hop_mask=hop_mask)
 
-            def teleport():
-                s2, consumed = _execute_discrete(env, st, act, batch)
+            def teleport():     # along navigation-graph edges
+                s2, consumed = teleport_hops(st, act.hops, hop_mask, batch.viewpoints, batch.vp_mask,
+                                             batch.adjacency)
                 return c.walk._replace(state=s2, going=jnp.zeros((b,), bool), blocked=jnp.zeros((b,), bool),
                                        consumed=consumed)
 
