@@ -19,6 +19,8 @@
 #   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES (16, 2).
 #   PRETRAIN_ITERS (default 5000): 0 skips pretraining and its compile (the model is fine-tuned from its
 #          initialisation: for a call too short for both compiles; say so beside its figures).
+#   FINETUNE_ITERS (default 2000): 0 skips fine-tuning and its compile as well (the evaluation's program is then
+#          the only compile: for a call too short for anything but evaluating the model at its initialisation).
 #   BASELINES (default expert): comma-separated baselines evaluated beside the model (empty: the model only; each
 #          one is another batch of continuous MJX rollouts, latency bound on a GPU).
 #
@@ -58,7 +60,8 @@ timeout "$REM" python3 -m experiments.train --config "$CONFIG" $D --out "$RUN" -
   --set env.mode=discrete --set env.agent.solver_iterations=2 \
   --set train.pretrain_iters="${PRETRAIN_ITERS:-5000}" --set train.perception_iters=50 \
   --set train.pretrain_seconds="${PRETRAIN_S:-60}" \
-  --set train.finetune_iters=2000 --set train.finetune_seconds="${FINETUNE_S:-40}" --set train.ckpt_every=100000 \
+  --set train.finetune_iters="${FINETUNE_ITERS:-2000}" --set train.finetune_seconds="${FINETUNE_S:-40}" \
+  --set train.ckpt_every=100000 \
   --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 \
   --set eval.train_baselines="(${BASELINES-expert})" --set eval.pictures=1 --set eval.log_steps=true --set eval.plan_quorum=0 \
   2>&1 | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/train.log"
