@@ -19,8 +19,9 @@
 #   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES (16, 2).
 #   PRETRAIN_ITERS (default 5000): 0 skips pretraining and its compile (the model is fine-tuned from its
 #          initialisation: for a call too short for both compiles; say so beside its figures).
-#   FINETUNE_ITERS (default 2000): 0 skips fine-tuning and its compile as well (the evaluation's program is then
-#          the only compile: for a call too short for anything but evaluating the model at its initialisation).
+#   FINETUNE_ITERS (default 2000): 0 skips fine-tuning and its compile; with PRETRAIN_ITERS=0 as well the
+#          evaluation's program is the only compile (for a call too short for anything but evaluating the model at
+#          its initialisation).
 #   BASELINES (default expert): comma-separated baselines evaluated beside the model (empty: the model only; each
 #          one is another batch of continuous MJX rollouts, latency bound on a GPU).
 #
