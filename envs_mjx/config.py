@@ -84,6 +84,9 @@ class DataConfig:
     """Benchmark data: houses, the three episode families, perception/prediction targets
     (envs_mjx.episodes / instructions / targets / dataset, experiments.build_dataset). Counts are per house."""
     house_seed_start: int = 0           # house ids are generate_house seeds counted up from here
+    # Episode sampling and instruction wording (and the key of the `random` map-text encoder). Not the top-level
+    # training seed: training seeds of one config (ablations' --seeds) share one dataset and one evaluation split.
+    episode_seed: int = 0
     train_houses: int = 72              # one house partition shared by all families: unseen houses are never
     val_unseen_houses: int = 12         # train houses of any family
     test_unseen_houses: int = 12

@@ -8,9 +8,11 @@ family (`train.family`; SynREVERIE with the discrete environment), through the t
 family (`experiments.evaluate.evaluate_split`, argmax, the evaluation split) and the table is written in the
 paper's layout (`experiments.tables.format_ablation`).
 
-Values are means over seeds of the per-seed means over episodes; intervals are 95 % two-level percentile
-bootstraps (resample seeds, then episodes within each drawn seed), so they reflect both training-seed and
-episode variation; with one seed this is the plain bootstrap over episodes.
+A seed is the top-level training `seed` (initialisation, episode sampling, dropout) only: every seed of a variant
+trains and is evaluated on the same data (data.episode_seed; one dataset folder, see data_name), as seeds are in
+the paper's setting of one fixed benchmark. Values are means over seeds of the per-seed means over episodes;
+intervals are 95 % two-level percentile bootstraps (resample seeds, then episodes within each drawn seed), so
+they reflect both training-seed and episode variation; with one seed this is the plain bootstrap over episodes.
 
 Variants (paper Tables 4-7):
 - intermediate: Base Model (no object, map, waypoint or scene decoder; candidates from the external waypoint

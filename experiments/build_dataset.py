@@ -6,7 +6,7 @@ split in the VLN-CE format, one picture per family, and a manifest with statisti
 
 Atomic and resumable: everything is built in `data/.NAME.build-<hash>/` (per-file atomic writes, so an
 interrupted build resumes there, keeping finished houses and embedded texts) and renamed to `data/NAME`
-at the end. The hash covers the config sections that shape the data (seed, env, data, the model's BEV /
+at the end. The hash covers the config sections that shape the data (env, data with its episode_seed, the model's BEV /
 waypoint / latent sizes and, for a random text encoder, its sizes) and the source files that generate it,
 so a rerun with the same config and code only prints the summary.
 
@@ -53,13 +53,13 @@ R2R_CE_VAL_UNSEEN = {"episodes": 1839, "geodesic_mean": 8.9, "geodesic_p10": 5.8
 
 # ------------------------------------------------------------------------------------- config hash
 def data_sections(cfg: Config) -> dict:
-    """The parts of the config that shape the data."""
+    """The parts of the config that shape the data (the top-level training `seed` is not one of them)."""
     m = cfg.model
     model = {k: getattr(m, k) for k in ("bev_size", "bev_cell", "waypoint_upsample", "waypoint_sigma", "map_latent_dim")}
     if cfg.data.map_text_encoder == "random":
         model.update({k: getattr(m, k) for k in ("text_hidden", "text_layers", "text_heads", "text_intermediate",
                                                  "text_max_positions")})
-    return {"seed": cfg.seed, "env": to_dict(cfg.env), "data": to_dict(cfg.data), "model": model}
+    return {"env": to_dict(cfg.env), "data": to_dict(cfg.data), "model": model}
 
 
 def config_hash(cfg: Config) -> str:
@@ -101,7 +101,7 @@ def build_house(seed: int, cfg: Config, work: str) -> dict:
     for role, splits in _ROLE_SPLITS.items():
         roles[role] = {}
         for fam in E.FAMILIES:
-            out = E.house_episodes(ctx, fam, splits, cfg.data, cfg.seed)
+            out = E.house_episodes(ctx, fam, splits, cfg.data, cfg.data.episode_seed)
             roles[role][fam] = {sp: [_episode_record(ctx, fam, smp, text, p, cfg.env.agent) for smp, text, p in items]
                                 for sp, items in out.items()}
     ds.atomic_write_json(done, roles)
@@ -173,7 +173,7 @@ def make_embedder(cfg: Config):
     from p3nav_jax import text as tx
 
     model_cfg = dataclasses.replace(cfg.model, text_encoder=cfg.data.map_text_encoder)
-    params, tok = tx.build_text_encoder(jax.random.key(cfg.seed + 17), model_cfg)
+    params, tok = tx.build_text_encoder(jax.random.key(cfg.data.episode_seed + 17), model_cfg)
     fn = jax.jit(tx.sentence_embedding)
     dim = tx.config_of(params).hidden
     C = cfg.model.map_latent_dim

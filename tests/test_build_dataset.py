@@ -94,6 +94,9 @@ def test_config_hash_tracks_data_sections():
     assert bd.config_hash(dataclasses.replace(CFG, optim=dataclasses.replace(CFG.optim, lr=1.0))) == h
     assert bd.config_hash(dataclasses.replace(CFG, data=dataclasses.replace(CFG.data, r2r_paths_train=7))) != h
     assert bd.config_hash(dataclasses.replace(CFG, model=dataclasses.replace(CFG.model, bev_size=11))) != h
+    # training seeds share the data; the episode seed is the data's own
+    assert bd.config_hash(dataclasses.replace(CFG, seed=CFG.seed + 1)) == h
+    assert bd.config_hash(dataclasses.replace(CFG, data=dataclasses.replace(CFG.data, episode_seed=1))) != h
 
 
 def test_stored_targets_load_and_look_up(built):

@@ -385,6 +385,7 @@ def test_ablation_variants():
     names = {n: AB.data_name(c, base).name for n, c in AB.variants("intermediate", base) + AB.variants("bev_scale", base)}
     assert names["w/o Map Decoder"] == base.name and names["15 × 15"] == base.name
     assert names["11 × 11"] != base.name and names["21 × 21"] not in (base.name, names["11 × 11"])
+    assert AB.data_name(AB.seed_config(base, base.seed + 3), base).name == base.name      # seeds share the data
     with pytest.raises(ValueError, match="table"):
         AB.variants("nope", base)
 

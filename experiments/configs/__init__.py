@@ -23,7 +23,7 @@ __all__ = ["Config", "ConfigError", "get_config", "register", "list_configs", "a
 @dataclass(frozen=True)
 class Config:
     name: str = "custom"
-    seed: int = 0
+    seed: int = 0       # parameter initialisation and training randomness; the data's is data.episode_seed
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
