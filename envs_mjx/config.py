@@ -50,7 +50,8 @@ class AgentConfig:
     mass: float = 10.0                  # kg; the velocity actuators' kv is expressed relative to it
     settle_substeps: int = 3            # last substeps of an action command zero velocity: contacts push out
     velocity_gain: float = 1.0          # kv * timestep / mass; 1 = dead-beat velocity control (Euler integrator)
-    clearance_height: float = 0.05      # bottom of the collision capsule (navgraph.TRAVERSABLE_TOP): rugs are walked over
+    # bottom of the collision capsule (navgraph.TRAVERSABLE_TOP): rugs are walked over
+    clearance_height: float = 0.05
     collision_margin: float = 0.0       # contact margin of the capsule (MJX's capsule-box ignores margins)
     max_contact_geoms: int = 8          # MJX broad phase: nearest slots per geom type that get collision checks
     contact_impedance: float = 0.99     # MuJoCo solimp d of contacts (closer to 1 = harder walls)

@@ -417,7 +417,8 @@ def make_episode(ctx: HouseContext, family: str, sample: PathSample, text: str, 
                   if v != goal]
         extra = {"target_object_id": int(sample.target), "target_class": o.cls,
                  "success_viewpoints": [int(v) for v in sample.success],
-                 "relation_object_id": int(o.parent if o.parent >= 0 else (sample.neighbour if sample.neighbour is not None else -1))}
+                 "relation_object_id": int(o.parent if o.parent >= 0 else
+                                           (sample.neighbour if sample.neighbour is not None else -1))}
         geodesic = float(min(g.vp_geodesic[start, v] for v in sample.success))
     else:
         goals = [{"position": _hab(xy[-1]), "radius": 3.0}]
@@ -446,7 +447,8 @@ def _counts(cfg, family: str, split: str) -> tuple[int, int]:
     if family == "SynRxR-CE":
         n = {"train": cfg.rxr_paths_train, "val_seen": cfg.rxr_paths_val_seen}.get(split, cfg.rxr_paths_unseen)
         return n, cfg.rxr_instructions_per_path
-    n = {"train": cfg.reverie_targets_train, "val_seen": cfg.reverie_targets_val_seen}.get(split, cfg.reverie_targets_unseen)
+    n = {"train": cfg.reverie_targets_train,
+         "val_seen": cfg.reverie_targets_val_seen}.get(split, cfg.reverie_targets_unseen)
     return n, 1
 
 

@@ -19,7 +19,8 @@ def best_candidate(candidates, cand_mask, field, origin, resolution, current_xy,
     """(index () int32, stop () bool): the valid candidate (P, 2) with the smallest geodesic distance to
     the goal of `field` (Hg, Wg) (navgraph conventions: origin (2,), resolution), and whether the expert
     says STOP: the agent at current_xy (2,) is already inside the success radius (geodesic distance
-    <= success_distance, the comparison of p3nav_jax.metrics.within_success (ETPNav)). With no valid candidate: index -1, stop True.
+    <= success_distance, the comparison of p3nav_jax.metrics.within_success (ETPNav)). With no valid
+    candidate: index -1, stop True.
     Jittable and vmappable."""
     from .navgraph import geodesic_lookup
     candidates = jnp.asarray(candidates)

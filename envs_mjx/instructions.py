@@ -308,7 +308,8 @@ def r2r_instruction(scene: Scene, facts: PathFacts, distance: np.ndarray, rng: n
                 left_start = True
             last = entered[k][-1]
             if len(entered[k]) > 1:
-                parts.append((2, f"go through the {_room(scene, entered[k][0], rng)} into the {_room(scene, last, rng)}"))
+                parts.append((2, f"go through the {_room(scene, entered[k][0], rng)} "
+                                 f"into the {_room(scene, last, rng)}"))
             else:
                 parts.append((4 if k == last_hop else 2,
                               _pick(rng, ("enter the {}", "go into the {}", "walk into the {}",
@@ -425,9 +426,10 @@ def rxr_instruction(scene: Scene, facts: PathFacts, distance: np.ndarray, rng: n
     extra = [o for o in facts.near[-1] if _is_landmark(scene, o) and o not in used
              and scene.objects[o].cls not in used_cls][:1]
     for o in extra:
-        out.append(f"The {_obj(scene, o, rng)} should be {_where(facts.points[-1], heading, scene.objects[o].center, rng)}.")
-    out.append(_pick(rng, ("That is your destination.", "You have reached the end of the path.", "This is where you stop.",
-                           "You are done.")))
+        out.append(f"The {_obj(scene, o, rng)} should be "
+                   f"{_where(facts.points[-1], heading, scene.objects[o].center, rng)}.")
+    out.append(_pick(rng, ("That is your destination.", "You have reached the end of the path.",
+                           "This is where you stop.", "You are done.")))
     return " ".join(out)
 
 
@@ -444,7 +446,8 @@ def _where(origin, heading, p, rng) -> str:
 def reverie_expression(scene: Scene, target: int, neighbour: int | None) -> tuple[str, str, str | None]:
     """(room kind, class, relation class or None) that names a REVERIE target: its support, else a neighbour."""
     o = scene.objects[target]
-    rel = scene.objects[o.parent].cls if o.parent >= 0 else (scene.objects[neighbour].cls if neighbour is not None else None)
+    rel = scene.objects[o.parent].cls if o.parent >= 0 else (scene.objects[neighbour].cls
+                                                             if neighbour is not None else None)
     return scene.rooms[o.room].kind, o.cls, rel
 
 

@@ -109,7 +109,8 @@ def _wrap(name: str, agent: AgentConfig, geoms: list[str], agent_xml: str, custo
   {_option_xml(agent)}
   <visual><headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/><global offwidth="640" offheight="480"/></visual>
   {custom}
-  <default><geom solref="{2 * agent.timestep:.9g} 1" solimp="{agent.contact_impedance:.9g} {agent.contact_impedance:.9g} 0.001"/></default>
+  <default><geom solref="{2 * agent.timestep:.9g} 1"
+                 solimp="{agent.contact_impedance:.9g} {agent.contact_impedance:.9g} 0.001"/></default>
   <asset><material name="default" rgba="1 1 1 1"/></asset>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 10" dir="-0.3 -0.5 -1"/>

@@ -304,7 +304,8 @@ def _grid_path(field, origin, resolution, start_xy) -> np.ndarray:
         best, nxt = field[iy, ix], None
         for dy, dx, c in steps:
             y, x = iy + dy, ix + dx
-            if 0 <= y < H and 0 <= x < W and free[y, x] and field[y, x] < best - 1e-6 and field[y, x] + c <= field[iy, ix] + 1e-4:
+            if (0 <= y < H and 0 <= x < W and free[y, x] and field[y, x] < best - 1e-6
+                    and field[y, x] + c <= field[iy, ix] + 1e-4):
                 best, nxt = field[y, x], (y, x)
         if nxt is None:
             break

@@ -104,7 +104,8 @@ def validate_scene_config(cfg: SceneConfig) -> None:
          f"<= room_min_size - 2 * (wall_thickness + 0.2) = {cfg.room_min_size - 2 * _door_margin(cfg):.3f}")
     need(cfg.door_height < cfg.wall_height, "door_height", f"< wall_height ({cfg.wall_height})")
     need(cfg.wall_thickness < 0.25 * cfg.room_min_size, "wall_thickness", f"< room_min_size / 4")
-    need(cfg.max_edge_length >= cfg.viewpoint_spacing, "max_edge_length", f">= viewpoint_spacing ({cfg.viewpoint_spacing})")
+    need(cfg.max_edge_length >= cfg.viewpoint_spacing, "max_edge_length",
+         f">= viewpoint_spacing ({cfg.viewpoint_spacing})")
     need(cfg.max_boxes >= 7 * cfg.max_rooms, "max_boxes",
          f">= 7 * max_rooms = {7 * cfg.max_rooms} (floor, ceiling and walls of every room)")
     for name in ("max_spheres", "max_capsules", "max_ellipsoids", "max_objects", "max_objects_per_room"):
@@ -171,7 +172,8 @@ class _OBB:
         (ux, uy), (vx, vy) = self.axes()
         out = []
         for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
-            out.append((self.cx + sx * self.hx * ux + sy * self.hy * vx, self.cy + sx * self.hx * uy + sy * self.hy * vy))
+            out.append((self.cx + sx * self.hx * ux + sy * self.hy * vx,
+                        self.cy + sx * self.hx * uy + sy * self.hy * vy))
         return np.array(out)
 
 
@@ -305,7 +307,8 @@ def _design(cls: str, rng: np.random.Generator, variant: str = "") -> tuple[list
         w = u(1.7, 2.3) if cls == "sofa" else u(0.8, 0.95)
         d = u(0.85, 0.95) if cls == "sofa" else u(0.8, 0.9)
         arm, back, seat_h = 0.15, 0.2, 0.42
-        parts = [B(0, back / 2, 0, w - 2 * arm, d - back, seat_h, "main"), B(0, -d / 2 + back / 2, 0, w, back, 0.85, "accent"),
+        parts = [B(0, back / 2, 0, w - 2 * arm, d - back, seat_h, "main"),
+                 B(0, -d / 2 + back / 2, 0, w, back, 0.85, "accent"),
                  B(-w / 2 + arm / 2, 0, 0, arm, d, 0.6, "accent"), B(w / 2 - arm / 2, 0, 0, arm, d, 0.6, "accent")]
         return parts, [S(0, back / 2, w / 2 - arm - 0.02, (d - back) / 2 - 0.02, seat_h)]
     if cls == "tv":
@@ -332,7 +335,8 @@ def _design(cls: str, rng: np.random.Generator, variant: str = "") -> tuple[list
     if cls == "chair":
         w = d = 0.45
         return [B(0, 0, 0.43, w, d, 0.04, "main"), B(0, -d / 2 + 0.025, 0.47, w, 0.05, 0.45, "accent"),
-                B(-w / 2 + 0.02, 0, 0, 0.04, d - 0.04, 0.43, "accent"), B(w / 2 - 0.02, 0, 0, 0.04, d - 0.04, 0.43, "accent")], []
+                B(-w / 2 + 0.02, 0, 0, 0.04, d - 0.04, 0.43, "accent"),
+                B(w / 2 - 0.02, 0, 0, 0.04, d - 0.04, 0.43, "accent")], []
     if cls == "desk":
         w, d, h = u(1.1, 1.5), 0.65, 0.75
         return [B(0, 0, h - 0.04, w, d, 0.04, "main"), B(-w / 2 + 0.02, 0, 0, 0.04, d - 0.04, h - 0.04, "accent"),
@@ -574,7 +578,8 @@ def _structure(rooms: list[Room], doors: list[dict], cfg: SceneConfig, footprint
         box(x0, y0, H, x1, y1, H + CEILING_THICKNESS, CEILING_RGB, CLASS_ID["ceiling"], r.room_id)
         wall_rgb = ROOM_WALL_RGB[r.kind]
         # side: (axis of the wall line, line coordinate, inward sign, along-range)
-        for axis, line, inward, a0, a1 in ((1, y0, +1, x0, x1), (1, y1, -1, x0, x1), (0, x0, +1, y0, y1), (0, x1, -1, y0, y1)):
+        for axis, line, inward, a0, a1 in ((1, y0, +1, x0, x1), (1, y1, -1, x0, x1),
+                                           (0, x0, +1, y0, y1), (0, x1, -1, y0, y1)):
             boundary = (fy0, fy1) if axis == 1 else (fx0, fx1)
             exterior = any(abs(line - b) < _EPS for b in boundary)
             inner = line + inward * t / 2
@@ -923,8 +928,8 @@ def generate_house(seed: int, cfg: SceneConfig | None = None) -> Scene:
                     budget.take(cparts)
                     room_id = objects[p.object_id].room
                     geoms += _emit(cparts, obb, base, _colour(rng, child), child, oid, room_id)
-                    objects.append(SceneObject(oid, child, _floats(wx, wy, base + top / 2), _floats(2 * hx, 2 * hy, top),
-                                               float(obb.yaw), p.object_id, room_id))
+                    objects.append(SceneObject(oid, child, _floats(wx, wy, base + top / 2),
+                                               _floats(2 * hx, 2 * hy, top), float(obb.yaw), p.object_id, room_id))
                     break
 
     arrays = _fill_slots(geoms, cfg)

@@ -219,7 +219,8 @@ def bev_labels(crops: np.ndarray, bev_size: int) -> np.ndarray:
     N, n, _ = crops.shape
     b = n // bev_size
     if b * bev_size != n:
-        raise ValueError(f"data.map_raster_resolution must divide model.bev_cell (crop side {n} px, bev_size {bev_size})")
+        raise ValueError(f"data.map_raster_resolution must divide model.bev_cell "
+                         f"(crop side {n} px, bev_size {bev_size})")
     cell = (np.arange(n) // b)
     flat = (np.arange(N)[:, None, None] * bev_size + cell[None, :, None]) * bev_size + cell[None, None, :]
     valid = crops != EMPTY
@@ -542,7 +543,8 @@ def pose_targets(t: HouseTables, h, pose, spec: TargetSpec) -> dict:
     wxy = pose[:2] + jnp.stack([c * wp[:, 0] - s * wp[:, 1], s * wp[:, 0] + c * wp[:, 1]], -1)
     bearing = pose[2] + jnp.arctan2(wp[:, 1], wp[:, 0])
     future = jnp.where(wmask[:, None], map_latent_at(t, h, wxy, bearing, spec), 0.0)
-    return {"obj_cls": cls, "obj_box": box, "obj_mask": omask, "map_latent": map_latent_at(t, h, pose[:2], pose[2], spec),
+    return {"obj_cls": cls, "obj_box": box, "obj_mask": omask,
+            "map_latent": map_latent_at(t, h, pose[:2], pose[2], spec),
             "wp_heatmap": heat, "wp_pos": wp, "wp_mask": wmask, "future_latent": future}
 
 

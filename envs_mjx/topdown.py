@@ -113,7 +113,8 @@ def draw_topdown(scene: Scene, navgraph=None, agent_pose=None, path=None, ref_pa
         _draw_geom(cv, GEOM_BOX, scene.geom_pos[g], scene.geom_size[g], yaw[g], _WALL_RGB)
     for g in np.nonzero(m & (scene.geom_class == frame))[0]:   # doorway: a thin brown threshold line
         _draw_geom(cv, GEOM_BOX, scene.geom_pos[g], scene.geom_size[g] * np.array([1.0, 0.35, 1.0])
-                   if scene.geom_size[g, 0] > scene.geom_size[g, 1] else scene.geom_size[g] * np.array([0.35, 1.0, 1.0]),
+                   if scene.geom_size[g, 0] > scene.geom_size[g, 1]
+                   else scene.geom_size[g] * np.array([0.35, 1.0, 1.0]),
                    yaw[g], (150, 100, 60))
 
     # objects: rugs, then furniture (low to high), then small objects on top
@@ -166,7 +167,8 @@ def draw_topdown(scene: Scene, navgraph=None, agent_pose=None, path=None, ref_pa
         a = cv.px((x, y))
         b = cv.px((x + 0.6 * math.cos(th), y + 0.6 * math.sin(th)))
         cv2.circle(img, tuple(int(v) for v in a), 6, _AGENT_RGB, -1, cv2.LINE_AA)
-        cv2.arrowedLine(img, tuple(int(v) for v in a), tuple(int(v) for v in b), _AGENT_RGB, 2, cv2.LINE_AA, tipLength=0.35)
+        cv2.arrowedLine(img, tuple(int(v) for v in a), tuple(int(v) for v in b), _AGENT_RGB, 2, cv2.LINE_AA,
+                        tipLength=0.35)
     return img
 
 

@@ -175,7 +175,8 @@ def _run_env(args) -> dict:
         first, run, _ = _timed(fns["rollout"], state, acts, repeats=args.repeats)
         row["physics"] = dict(compile_s=first - run, call_s=run, env_steps_per_s=b * n_act / run)
         first, run, _ = _timed(fns["observe"], state, repeats=args.repeats)
-        row["render"] = dict(compile_s=first - run, call_s=run, renders_per_s=b / run, rays_per_s=b * rays_per_env / run)
+        row["render"] = dict(compile_s=first - run, call_s=run, renders_per_s=b / run,
+                             rays_per_s=b * rays_per_env / run)
         first, run, (dist_f, id_f) = _timed(fns["fast"], state, repeats=args.repeats)
         row["caster"] = dict(fast_compile_s=first - run, fast_call_s=run, fast_rays_per_s=b * rays_per_env / run)
         if b * rays_per_env <= args.ref_max_rays:

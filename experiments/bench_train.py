@@ -140,7 +140,8 @@ def format_table(results: list[dict]) -> str:
     """One row per (phase, batch): compile s, it/s, agent planning steps/s, env actions/s, and the ratio of
     agent steps/s to the batch-1 row of the same phase when one was measured (what batching buys)."""
     base = {r["phase"]: r["agent_steps_per_s"] for r in results if r["batch"] == 1}
-    head = f"{'phase':<9} {'batch':>5} {'compile s':>9} {'it/s':>8} {'agent steps/s':>13} {'actions/s':>9} {'vs b=1':>7}"
+    head = (f"{'phase':<9} {'batch':>5} {'compile s':>9} {'it/s':>8} "
+            f"{'agent steps/s':>13} {'actions/s':>9} {'vs b=1':>7}")
     rows = [head, "-" * len(head)]
     for r in results:
         ratio = r["agent_steps_per_s"] / base[r["phase"]] if base.get(r["phase"]) else float("nan")

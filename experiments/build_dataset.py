@@ -55,7 +55,8 @@ R2R_CE_VAL_UNSEEN = {"episodes": 1839, "geodesic_mean": 8.9, "geodesic_p10": 5.8
 def data_sections(cfg: Config) -> dict:
     """The parts of the config that shape the data (the top-level training `seed` is not one of them)."""
     m = cfg.model
-    model = {k: getattr(m, k) for k in ("bev_size", "bev_cell", "waypoint_upsample", "waypoint_sigma", "map_latent_dim")}
+    model = {k: getattr(m, k) for k in ("bev_size", "bev_cell", "waypoint_upsample", "waypoint_sigma",
+                                        "map_latent_dim")}
     if cfg.data.map_text_encoder == "random":
         model.update({k: getattr(m, k) for k in ("text_hidden", "text_layers", "text_heads", "text_intermediate",
                                                  "text_max_positions")})
@@ -266,8 +267,8 @@ def assemble_episodes(cfg: Config, work: Path, partition: dict[str, list[int]]) 
             ep_path, gt_path = ds.episode_paths(work, fam, split)
             eio.write_episodes(str(ep_path), eps, vocab)
             eio.write_gt(str(gt_path), gts)
-            stats[fam]["splits"][split] = _split_stats(eps, role_houses=len(partition["train"] if split in
-                                                                               ("train", "val_seen") else partition[split]))
+            stats[fam]["splits"][split] = _split_stats(
+                eps, role_houses=len(partition["train"] if split in ("train", "val_seen") else partition[split]))
     return stats
 
 
@@ -363,8 +364,9 @@ def summary_table(manifest: dict) -> str:
     if r and r["episodes"]:
         g = R2R_CE_VAL_UNSEEN
         rows.append(f"SynR2R-CE val_unseen vs genuine R2R-CE val_unseen: episodes {r['episodes']} vs {g['episodes']}, "
-                    f"geodesic mean {r['geodesic_mean']:.1f} (p10 {r['geodesic_p10']:.1f}, p90 {r['geodesic_p90']:.1f}) "
-                    f"vs {g['geodesic_mean']} ({g['geodesic_p10']}, {g['geodesic_p90']}) m, words {r['words_mean']:.1f} vs "
+                    f"geodesic mean {r['geodesic_mean']:.1f} (p10 {r['geodesic_p10']:.1f}, "
+                    f"p90 {r['geodesic_p90']:.1f}) vs {g['geodesic_mean']} "
+                    f"({g['geodesic_p10']}, {g['geodesic_p90']}) m, words {r['words_mean']:.1f} vs "
                     f"{g['words_mean']}, reference viewpoints {r['viewpoints_min']}-{r['viewpoints_max']} vs "
                     f"{g['ref_path_viewpoints']}")
     ph = ", ".join(f"{k} {v:.0f} s" for k, v in manifest.get("phase_seconds", {}).items())

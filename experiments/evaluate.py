@@ -445,7 +445,8 @@ def read_predictions(path) -> dict[str, dict]:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_config_arguments(ap, default=None)
-    ap.add_argument("--checkpoint", default=None, help="checkpoint file or directory (latest); needed for --policy model")
+    ap.add_argument("--checkpoint", default=None,
+                    help="checkpoint file or directory (latest); needed for --policy model")
     ap.add_argument("--split", default=None, help="split(s), comma-separated (default eval.split, val_unseen); "
                     "Table 1 shows every split evaluated")
     ap.add_argument("--family", default="all", help="r2r | rxr | reverie | all")

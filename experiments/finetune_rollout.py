@@ -52,7 +52,8 @@ from p3nav_jax.planner import project_text
 from p3nav_jax.pretrain_heads import og_logits
 
 __all__ = ["perceive", "plan", "model_observe", "external_waypoints", "agent_obs", "node_geodesics",
-           "expert_node", "execute", "stop_episodes", "node_ce", "RolloutOut", "finetune_rollout", "rollout_agent_steps"]
+           "expert_node", "execute", "stop_episodes", "node_ce", "RolloutOut", "finetune_rollout",
+           "rollout_agent_steps"]
 
 
 # --------------------------------------------------------------------------------- the agent step, split

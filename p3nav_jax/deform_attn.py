@@ -30,7 +30,8 @@ def _check_shapes(spatial_shapes: Sequence[Sequence[int]]) -> SpatialShapes:
     try:
         shapes = tuple((int(h), int(w)) for h, w in spatial_shapes)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"spatial_shapes must be a static tuple of (H_l, W_l) int pairs, got {spatial_shapes!r}") from e
+        raise ValueError(f"spatial_shapes must be a static tuple of (H_l, W_l) int pairs, "
+                         f"got {spatial_shapes!r}") from e
     if not shapes or any(h <= 0 or w <= 0 for h, w in shapes):
         raise ValueError(f"spatial_shapes must be a non-empty tuple of positive (H_l, W_l), got {shapes}")
     return shapes

@@ -80,7 +80,8 @@ def config_from_hf(cfg: dict, source: str = "config.json") -> TextConfig:
     if cfg.get("hidden_act", "gelu") != "gelu":
         raise ValueError(f"{source}: hidden_act must be 'gelu' (exact erf GELU), got {cfg['hidden_act']!r}")
     if cfg.get("position_embedding_type", "absolute") != "absolute":
-        raise ValueError(f"{source}: position_embedding_type must be 'absolute', got {cfg['position_embedding_type']!r}")
+        raise ValueError(f"{source}: position_embedding_type must be 'absolute', "
+                         f"got {cfg['position_embedding_type']!r}")
     if not math.isclose(cfg.get("layer_norm_eps", BERT_LN_EPS), BERT_LN_EPS):
         raise ValueError(f"{source}: layer_norm_eps must be {BERT_LN_EPS} (encode's eps), got {cfg['layer_norm_eps']}")
     return TextConfig(vocab_size=cfg["vocab_size"], hidden=cfg["hidden_size"], n_layers=cfg["num_hidden_layers"],

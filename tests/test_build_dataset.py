@@ -67,7 +67,8 @@ def test_files_read_back_and_splits_are_disjoint(built):
                 words = [vocab["itos"][t] for t in e.instruction_tokens if t != eio.PAD_INDEX]
                 assert words == eio.split_words(e.instruction_text)
                 sx, sy, _ = eio.habitat_to_world(e.start_position)
-                np.testing.assert_allclose(eio.habitat_to_world(gt[e.episode_id]["locations"][0])[:2], (sx, sy), atol=1e-5)
+                np.testing.assert_allclose(eio.habitat_to_world(gt[e.episode_id]["locations"][0])[:2], (sx, sy),
+                                           atol=1e-5)
                 assert gt[e.episode_id]["actions"][-1] == eio.ACTION_STOP
                 if fam == "SynREVERIE":
                     assert e.extra["target_class"] and e.extra["success_viewpoints"]

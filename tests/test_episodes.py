@@ -101,8 +101,10 @@ def test_object_visibility_matches_mj_ray(ctxs):
                 vis |= (hit < 0 or hit >= L - 1e-4) and L <= E.MAX_VIS_RANGE
             assert ctx.visible[v, o.object_id] == vis, (v, o.object_id, o.cls)
             checked[vis] += 1
-            fd = np.hypot(*np.maximum(np.abs(np.array([[math.cos(o.yaw), math.sin(o.yaw)], [-math.sin(o.yaw), math.cos(o.yaw)]])
-                                                 @ (nav.viewpoints[v] - np.array(o.center[:2]))) - np.array(o.size[:2]) / 2, 0))
+            fd = np.hypot(*np.maximum(np.abs(np.array([[math.cos(o.yaw), math.sin(o.yaw)],
+                                                       [-math.sin(o.yaw), math.cos(o.yaw)]])
+                                             @ (nav.viewpoints[v] - np.array(o.center[:2])))
+                                      - np.array(o.size[:2]) / 2, 0))
             assert abs(ctx.distance[v, o.object_id] - fd) < 1e-4
     assert checked[True] > 5 and checked[False] > 5     # both outcomes exercised
 

@@ -250,8 +250,8 @@ def test_tables_layout():
                      "60.06 [40.00, 60.00]", "25.00 [20.00, 30.00]", "39.94", "26.03"]
     assert len(t1) == 2                                               # expert has no SynREVERIE row
     t2 = _md_table(md, "**Table 2.**")
-    assert t2[0] == ["Methods", "R2R-CE NE↓", "R2R-CE OSR↑", "R2R-CE SR↑", "R2R-CE SPL↑", "RxR-CE NE↓", "RxR-CE SR↑",
-                     "RxR-CE SPL↑", "RxR-CE nDTW↑", "RxR-CE SDTW↑"]
+    assert t2[0] == ["Methods", "R2R-CE NE↓", "R2R-CE OSR↑", "R2R-CE SR↑", "R2R-CE SPL↑", "RxR-CE NE↓",
+                     "RxR-CE SR↑", "RxR-CE SPL↑", "RxR-CE nDTW↑", "RxR-CE SDTW↑"]
     assert t2[1][1:3] == ["4.39", "69.00"] and t2[1][5] == "5.42" and t2[1][8:] == ["64.29", "48.04"]
     assert t2[2] == ["expert", "4.39", "69.00", "100.00", "25.00 [20.00, 30.00]", "–", "–", "–", "–", "–"]
     ab = TB.format_ablation("Table 5", "Scale", {"11 × 11": {"SynR2R-CE": m}})
@@ -382,7 +382,8 @@ def test_ablation_variants():
     assert rev.env.mode == "discrete" and rev.train.family == "SynREVERIE"
     assert AB.family_config(base, "rxr").env.mode == "continuous"
     # network-only variants share the base's dataset folder; data-shaping ones get their own
-    names = {n: AB.data_name(c, base).name for n, c in AB.variants("intermediate", base) + AB.variants("bev_scale", base)}
+    names = {n: AB.data_name(c, base).name
+             for n, c in AB.variants("intermediate", base) + AB.variants("bev_scale", base)}
     assert names["w/o Map Decoder"] == base.name and names["15 × 15"] == base.name
     assert names["11 × 11"] != base.name and names["21 × 21"] not in (base.name, names["11 × 11"])
     assert AB.data_name(AB.seed_config(base, base.seed + 3), base).name == base.name      # seeds share the data

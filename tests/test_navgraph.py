@@ -124,12 +124,14 @@ def test_rugs_are_traversable():
     g = np.nonzero(sc.geom_mask & (sc.geom_object == rug.object_id))[0]
     assert len(g) == 1
     # cells under the rug are blocked exactly when the direct check (which ignores the rug) says so
-    pts = np.array(rug.center[:2])[None] + np.random.default_rng(1).uniform(-0.5, 0.5, (200, 2)) * np.array(rug.size[:2]) * 0.9
+    pts = (np.array(rug.center[:2])[None]
+           + np.random.default_rng(1).uniform(-0.5, 0.5, (200, 2)) * np.array(rug.size[:2]) * 0.9)
     cells = np.rint((pts - origin) / 0.1).astype(int)
     centres = origin + 0.1 * cells
     d = _direct_distance(sc, centres)
     assert np.any(d > 0.15)
-    np.testing.assert_array_equal(occ[cells[:, 1], cells[:, 0]][np.abs(d - 0.1) > 1e-6], (d <= 0.1)[np.abs(d - 0.1) > 1e-6])
+    np.testing.assert_array_equal(occ[cells[:, 1], cells[:, 0]][np.abs(d - 0.1) > 1e-6],
+                                  (d <= 0.1)[np.abs(d - 0.1) > 1e-6])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -240,7 +242,8 @@ def test_geodesic_lookup(graph, lookup_jit):
     centres = origin + res * np.stack([fx[pick], fy[pick]], -1)
     want_a = f64[fy[pick], fx[pick]]
     # (b) inside fully finite 2x2 blocks: bilinear interpolation (numpy float64 reference)
-    blk = np.isfinite(field[:-1, :-1]) & np.isfinite(field[1:, :-1]) & np.isfinite(field[:-1, 1:]) & np.isfinite(field[1:, 1:])
+    blk = (np.isfinite(field[:-1, :-1]) & np.isfinite(field[1:, :-1])
+           & np.isfinite(field[:-1, 1:]) & np.isfinite(field[1:, 1:]))
     by, bx = np.nonzero(blk)
     sel = rng.choice(len(bx), 200, replace=False)
     t = rng.uniform(0.05, 0.95, (200, 2))
@@ -319,7 +322,8 @@ def test_topdown_and_show(scene, graph, tmp_path):
                        ref_path=graph.viewpoints[3:6], scale_px_per_m=30)
     x0, y0, x1, y1 = scene.bounds
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
-    assert img.shape[1] == pytest.approx((x1 - x0) * 30 + 48, abs=2) and img.shape[0] == pytest.approx((y1 - y0) * 30 + 48, abs=2)
+    assert (img.shape[1] == pytest.approx((x1 - x0) * 30 + 48, abs=2)
+            and img.shape[0] == pytest.approx((y1 - y0) * 30 + 48, abs=2))
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 50
     from envs_mjx.show import main
     out = main(["--seed", "3", "--small", "--out", str(tmp_path), "--scale", "20"])

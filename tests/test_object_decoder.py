@@ -162,5 +162,6 @@ def test_box_decoding_conventions():
     np.testing.assert_allclose(boxes[0, :2], [0.0, 0.0], atol=1e-6)
     # u = 0.5/15 -> column 0.5 -> y = (7.5 - 0.5) * 0.5 = 3.5 (left); v = 0.5 -> x = 0
     np.testing.assert_allclose(boxes[1], [0.0, 3.5, 2.0, 3.0, 1.0, 0.0, 0.5], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(od.boxes_to_bev5(jnp.asarray(boxes)))[1], [0, 3.5, 2, 3, np.pi / 2], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(od.boxes_to_bev5(jnp.asarray(boxes)))[1], [0, 3.5, 2, 3, np.pi / 2],
+                               atol=1e-5)
     np.testing.assert_allclose(np.asarray(od.encode_boxes(jnp.asarray(boxes))), ref_encode(boxes), atol=1e-5)

@@ -37,7 +37,8 @@ def make_features(key, cfg, b: int, cand_pos=None, cand_mask=None) -> Features:
                              jax.random.normal(k[4], (b, n_o, 2)), jnp.ones((b, n_o, 1))], -1)
     return Features(bev=jax.random.normal(k[5], (b, s2, c)), obj=jax.random.normal(k[6], (b, n_o, c)),
                     obj_logits=jax.random.normal(k[7], (b, n_o, cfg.num_object_classes)), obj_boxes=boxes,
-                    map=jax.random.normal(k[8], (b, s2, c)), map_latent=jax.random.normal(k[9], (b, cfg.map_latent_dim)),
+                    map=jax.random.normal(k[8], (b, s2, c)),
+                    map_latent=jax.random.normal(k[9], (b, cfg.map_latent_dim)),
                     wp=jax.random.normal(k[10], (b, s2, c)), heatmap=jax.random.uniform(k[11], (b, hh, hh)) * 10,
                     cand_pos=cand_pos, cand_score=jnp.zeros((b, p)), cand_mask=cand_mask,
                     scene=jax.random.normal(k[0], (b, p, c)) * cand_mask[..., None],

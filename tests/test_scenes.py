@@ -164,7 +164,8 @@ def test_room_counts_and_layout(tiny_scenes, paper_scenes):
             assert r.kind in ROOM_TYPES
             w, h = r.rect[2] - r.rect[0], r.rect[3] - r.rect[1]
             assert cfg.room_min_size - 1e-6 <= min(w, h) and max(w, h) <= cfg.room_max_size + 1e-6
-            assert x0 - 1e-9 <= r.rect[0] and r.rect[2] <= x1 + 1e-9 and y0 - 1e-9 <= r.rect[1] and r.rect[3] <= y1 + 1e-9
+            assert (x0 - 1e-9 <= r.rect[0] and r.rect[2] <= x1 + 1e-9
+                    and y0 - 1e-9 <= r.rect[1] and r.rect[3] <= y1 + 1e-9)
             area += w * h
         # rooms tile the footprint: total area and no pairwise overlap
         assert area == pytest.approx((x1 - x0) * (y1 - y0), rel=1e-9)

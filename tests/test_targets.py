@@ -106,7 +106,8 @@ def test_objects_waypoints_and_latents_match_numpy(houses, tables, batch_fn):
         m = out["obj_mask"][b]
         assert m.sum() == len(ref) and m[:len(ref)].all()
         np.testing.assert_array_equal(out["obj_cls"][b][:len(ref)], [r[1] for r in ref])
-        np.testing.assert_allclose(out["obj_box"][b][:len(ref)], np.array([r[2] for r in ref]).reshape(-1, 7), atol=1e-4)
+        np.testing.assert_allclose(out["obj_box"][b][:len(ref)], np.array([r[2] for r in ref]).reshape(-1, 7),
+                                   atol=1e-4)
         n_obj += len(ref)
         # waypoints: viewpoints in (min, radius], in the BEV square, straight line free
         vp = nav.viewpoints.astype(np.float64)
@@ -254,7 +255,8 @@ def test_shapes_fit_the_model_losses(houses, tables, batch_fn):
     t = Targets(**batch_fn(tables, jnp.asarray(hs), jnp.asarray(ps)))
     B, m = N_POSES, CFG.model
     assert t.obj_box.shape == (B, SPEC.max_objects, 7) and t.obj_cls.dtype == jnp.int32
-    assert t.map_latent.shape == (B, m.map_latent_dim) and t.future_latent.shape == (B, SPEC.max_waypoints, m.map_latent_dim)
+    assert (t.map_latent.shape == (B, m.map_latent_dim)
+            and t.future_latent.shape == (B, SPEC.max_waypoints, m.map_latent_dim))
     assert np.isfinite(float(map_loss(jnp.zeros((B, m.map_latent_dim)), t.map_latent)))
     assert np.isfinite(float(heatmap_loss(jnp.zeros_like(t.wp_heatmap), t.wp_heatmap)))
     # scene_loss's shape contract (its Hungarian matching is too slow to run un-jitted here)

@@ -85,9 +85,8 @@ def tiny() -> Config:
     return Config(
         name="tiny",
         env=EnvConfig(
-            scene=SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12, max_capsules=12, max_ellipsoids=12,
-                               max_objects=40,
-                              max_viewpoints=48),
+            scene=SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12,
+                              max_capsules=12, max_ellipsoids=12, max_objects=40, max_viewpoints=48),
             agent=AgentConfig(max_move_steps=16, max_path_len=128),
             render=RenderConfig(num_views=12, height=16, width=16),
         ),

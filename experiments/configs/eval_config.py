@@ -18,7 +18,8 @@ class EvalConfig:
     max_steps_r2r: int = 15
     max_steps_rxr: int = 25
     max_steps_reverie: int = 15
-    max_hops: int = 0                    # graph hops executed per planning step; 0: train.max_hops (same as fine-tuning)
+    # graph hops executed per planning step; 0: train.max_hops (same as fine-tuning)
+    max_hops: int = 0
     # REVERIE grounding: the model's chosen object query names the nearest scene object within this radius
     grounding_radius: float = 1.0
     # intervals
