@@ -9,6 +9,7 @@ import pytest
 
 from experiments.configs import get_config
 from p3nav_jax import perception as P
+from p3nav_jax.layers import CHEAP_CODEGEN
 from p3nav_jax.waypoint_decoder import heatmap_target
 
 CFG = get_config("tiny").model
@@ -63,7 +64,8 @@ def weighted_total(cfg):
 def full():
     params = P.perception_init(jax.random.PRNGKey(0), CFG)
     obs, tg = make_batch(CFG)
-    grad_fn = jax.jit(jax.grad(weighted_total(CFG), has_aux=True))
+    # cheap code generation: these programs run once or twice, so XLA's optimisation is compile time only
+    grad_fn = jax.jit(jax.grad(weighted_total(CFG), has_aux=True), compiler_options=CHEAP_CODEGEN)
     return params, obs, tg, grad_fn
 
 
@@ -157,7 +159,7 @@ def off_run():
         losses = P.intermediate_losses(feats, tg, OFF)
         return losses["total"], (losses, feats)
 
-    grads, (losses, feats) = jax.jit(jax.grad(total, has_aux=True))(params)
+    grads, (losses, feats) = jax.jit(jax.grad(total, has_aux=True), compiler_options=CHEAP_CODEGEN)(params)
     return params, obs, grads, losses, feats
 
 
