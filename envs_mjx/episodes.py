@@ -452,12 +452,13 @@ def _counts(cfg, family: str, split: str) -> tuple[int, int]:
     return n, 1
 
 
-def house_episodes(ctx: HouseContext, family: str, splits: tuple[str, ...], data_cfg, seed: int) -> dict[str, list]:
-    """{split: [(PathSample, instruction text, path index)]} of one house for one family. `splits` is
-    ('train', 'val_seen') for a train house (val_seen drawn after train, never reusing its paths or targets)
-    or a single unseen split."""
+def house_episodes(ctx: HouseContext, family: str, splits: tuple[str, ...], data_cfg) -> dict[str, list]:
+    """{split: [(PathSample, instruction text, path index)]} of one house for one family, drawn from
+    data_cfg.episode_seed. `splits` is ('train', 'val_seen') for a train house (val_seen drawn after train, never
+    reusing its paths or targets) or a single unseen split."""
     if family not in FAMILIES:
         raise ValueError(f"family = {family!r}: expected one of {FAMILIES}")
+    seed = data_cfg.episode_seed
     exclude: set = set()
     out = {}
     for split in splits:

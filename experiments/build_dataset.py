@@ -102,7 +102,7 @@ def build_house(seed: int, cfg: Config, work: str) -> dict:
     for role, splits in _ROLE_SPLITS.items():
         roles[role] = {}
         for fam in E.FAMILIES:
-            out = E.house_episodes(ctx, fam, splits, cfg.data, cfg.data.episode_seed)
+            out = E.house_episodes(ctx, fam, splits, cfg.data)
             roles[role][fam] = {sp: [_episode_record(ctx, fam, smp, text, p, cfg.env.agent) for smp, text, p in items]
                                 for sp, items in out.items()}
     ds.atomic_write_json(done, roles)

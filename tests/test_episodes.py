@@ -1,4 +1,5 @@
 """Episode sampling: ray tests against MuJoCo's own ray caster, visibility, path families, splits, gt actions."""
+import dataclasses
 import math
 
 import mujoco
@@ -189,14 +190,15 @@ def test_house_partition_and_val_seen_disjoint(ctxs):
     with pytest.raises(ValueError, match="need 11 houses"):
         E.house_partition(list(range(10)), 7, 2, 2)
     for ctx in ctxs:
-        out = E.house_episodes(ctx, "SynR2R-CE", ("train", "val_seen"), CFG.data, 0)
+        out = E.house_episodes(ctx, "SynR2R-CE", ("train", "val_seen"), CFG.data)
         tr = {(min(s.path[0], s.path[-1]), max(s.path[0], s.path[-1])) for s, _, _ in out["train"]}
         vs = {(min(s.path[0], s.path[-1]), max(s.path[0], s.path[-1])) for s, _, _ in out["val_seen"]}
         assert tr.isdisjoint(vs)
-        rv = E.house_episodes(ctx, "SynREVERIE", ("train", "val_seen"), CFG.data, 0)
+        rv = E.house_episodes(ctx, "SynREVERIE", ("train", "val_seen"), CFG.data)
         assert {s.target for s, _, _ in rv["train"]}.isdisjoint({s.target for s, _, _ in rv["val_seen"]})
-    a = E.house_episodes(ctxs[0], "SynRxR-CE", ("val_unseen",), CFG.data, 3)
-    b = E.house_episodes(ctxs[0], "SynRxR-CE", ("val_unseen",), CFG.data, 3)
+    seed3 = dataclasses.replace(CFG.data, episode_seed=3)
+    a = E.house_episodes(ctxs[0], "SynRxR-CE", ("val_unseen",), seed3)
+    b = E.house_episodes(ctxs[0], "SynRxR-CE", ("val_unseen",), seed3)
     assert [(s.path, t) for s, t, _ in a["val_unseen"]] == [(s.path, t) for s, t, _ in b["val_unseen"]]
 
 

@@ -1,4 +1,5 @@
 """Grounded instructions: every room / object word refers to something present along the path."""
+import dataclasses
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ from experiments.configs import get_config
 from tiny_houses import navigable_houses
 
 CFG = get_config("tiny")
+DATA_SEED11 = dataclasses.replace(CFG.data, episode_seed=11)
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +22,7 @@ def episodes():
         ctx = E.house_context(scene, nav, CFG.env.agent.camera_height)
         for fam in E.FAMILIES:
             for splits in (("train", "val_seen"), ("val_unseen",)):
-                for items in E.house_episodes(ctx, fam, splits, CFG.data, seed=11).values():
+                for items in E.house_episodes(ctx, fam, splits, DATA_SEED11).values():
                     out += [(ctx, fam, smp, text) for smp, text, _ in items]
     return out
 
