@@ -29,8 +29,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from p3nav_jax.layers import CHEAP_CODEGEN
+
 ROOT = Path(__file__).resolve().parent.parent
-FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# the subprocesses get p3nav_jax.layers.CHEAP_CODEGEN for every program, as XLA_FLAGS
+FAST_XLA = " ".join(f"--{k}={str(v).lower()}" for k, v in CHEAP_CODEGEN.items())
 P_ITERS, F_ITERS = 3, 2
 OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
              "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
