@@ -27,6 +27,9 @@ Activation = Callable[[jax.Array], jax.Array]
 # milliseconds to run. The threefry bits are the same; a float transform of them may differ in the last bit.
 CHEAP_CODEGEN = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
+# jax.jit with CHEAP_CODEGEN: for programs that run a few times (tests, initialisers), where compiling dominates.
+cheap_jit = functools.partial(jax.jit, compiler_options=CHEAP_CODEGEN)
+
 
 def init_program(fn: Callable | None = None, *, static_argnames: Sequence[str] = ("cfg",)) -> Callable:
     """`fn` as one jitted program compiled with CHEAP_CODEGEN, `static_argnames` static (the config), for the
@@ -35,7 +38,7 @@ def init_program(fn: Callable | None = None, *, static_argnames: Sequence[str] =
     program)."""
     if fn is None:
         return lambda f: init_program(f, static_argnames=static_argnames)
-    jitted = jax.jit(fn, static_argnames=tuple(static_argnames), compiler_options=CHEAP_CODEGEN)
+    jitted = cheap_jit(fn, static_argnames=tuple(static_argnames))
 
     @functools.wraps(fn)
     def call(*args, **kwargs):

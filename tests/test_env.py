@@ -20,7 +20,7 @@ from envs_mjx.config import AgentConfig, EnvConfig, RenderConfig, SceneConfig
 from envs_mjx.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, NavEnv, stack_episodes
 from envs_mjx.scene_types import CLASS_ID, GEOM_BOX, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_SPHERE
 from envs_mjx.scenes import generate_house
-from p3nav_jax.layers import CHEAP_CODEGEN
+from p3nav_jax.layers import cheap_jit
 from reference_geometry import quat_mat
 
 TINY = SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12,
@@ -127,9 +127,9 @@ def fns(env):
 
     # cheap code generation for the programs that run a few times, where XLA's optimisation passes cost more
     # compile time than they save; not for the random walk's rollout (T physics steps: 33 s -> 50 s alone)
-    jit = lambda f: jax.jit(f, compiler_options=CHEAP_CODEGEN)
-    return dict(reset_b=jit(jax.vmap(env.reset)), rollout_b=jax.jit(jax.vmap(rollout)), reset=jit(env.reset),
-                step=jit(env.step), move_to=jit(env.move_to), teleport=jit(env.teleport), observe=jit(env.observe))
+    return dict(reset_b=cheap_jit(jax.vmap(env.reset)), rollout_b=jax.jit(jax.vmap(rollout)),
+                reset=cheap_jit(env.reset), step=cheap_jit(env.step), move_to=cheap_jit(env.move_to),
+                teleport=cheap_jit(env.teleport), observe=cheap_jit(env.observe))
 
 
 @pytest.fixture(scope="module")
@@ -322,8 +322,8 @@ def test_walk_hops_matches_hop_synchronised_move_to(env, houses, episodes, fns):
     # episode 2 has 2 actions left before max_episode_steps ends it (its walk needs more)
     s0 = s0._replace(step_count=s0.step_count.at[2].set(CFG.max_episode_steps - 2))
     # max_steps traced: one compiled program per schedule serves both limits
-    walk = jax.jit(jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None)), compiler_options=CHEAP_CODEGEN)
-    ref = jax.jit(lambda s, h, m, n: hop_synchronised_walk(env, s, h, m, n), compiler_options=CHEAP_CODEGEN)
+    walk = cheap_jit(jax.vmap(env.walk_hops, in_axes=(0, 0, 0, None)))
+    ref = cheap_jit(lambda s, h, m, n: hop_synchronised_walk(env, s, h, m, n))
     for max_steps in (jnp.int32(CFG.agent.max_move_steps), jnp.int32(3)):
         s_new, info = walk(s0, jnp.asarray(hops), jnp.asarray(mask), max_steps)
         s_ref, blocked, consumed = ref(s0, jnp.asarray(hops), jnp.asarray(mask), max_steps)

@@ -9,7 +9,7 @@ import pytest
 
 from experiments.configs import get_config
 from p3nav_jax import graph_memory as gm, model, pretrain_heads, text as text_lib
-from p3nav_jax.layers import CHEAP_CODEGEN
+from p3nav_jax.layers import cheap_jit
 from p3nav_jax.planner import planner_init
 from p3nav_jax.pretrain_heads import mlm_init, og_init
 from p3nav_jax.planner_gmc import to_agent_frame, to_world_frame
@@ -23,8 +23,8 @@ K, HW, L = 4, 16, 9          # views, image side, instruction length
 def agent():
     params = fill_params(model.param_shapes(CFG), jax.random.key(11))
     # cheap code generation: each program runs a few times, so XLA's optimisation is compile time only
-    step = jax.jit(lambda p, s, o, t: model.agent_step(p, s, o, t, CFG), compiler_options=CHEAP_CODEGEN)
-    enc = jax.jit(lambda p, tok, m: model.encode_instruction(p, tok, m, CFG), compiler_options=CHEAP_CODEGEN)
+    step = cheap_jit(lambda p, s, o, t: model.agent_step(p, s, o, t, CFG))
+    enc = cheap_jit(lambda p, tok, m: model.encode_instruction(p, tok, m, CFG))
     return params, step, enc
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from experiments.configs import get_config
 from p3nav_jax import perception as P
-from p3nav_jax.layers import CHEAP_CODEGEN
+from p3nav_jax.layers import cheap_jit
 from p3nav_jax.waypoint_decoder import heatmap_target
 
 CFG = get_config("tiny").model
@@ -65,7 +65,7 @@ def full():
     params = P.perception_init(jax.random.PRNGKey(0), CFG)
     obs, tg = make_batch(CFG)
     # cheap code generation: these programs run once or twice, so XLA's optimisation is compile time only
-    grad_fn = jax.jit(jax.grad(weighted_total(CFG), has_aux=True), compiler_options=CHEAP_CODEGEN)
+    grad_fn = cheap_jit(jax.grad(weighted_total(CFG), has_aux=True))
     return params, obs, tg, grad_fn
 
 
@@ -159,7 +159,7 @@ def off_run():
         losses = P.intermediate_losses(feats, tg, OFF)
         return losses["total"], (losses, feats)
 
-    grads, (losses, feats) = jax.jit(jax.grad(total, has_aux=True), compiler_options=CHEAP_CODEGEN)(params)
+    grads, (losses, feats) = cheap_jit(jax.grad(total, has_aux=True))(params)
     return params, obs, grads, losses, feats
 
 

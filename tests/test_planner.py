@@ -13,7 +13,7 @@ from hypothesis import given, settings, strategies as st
 
 from experiments.configs import get_config
 from p3nav_jax import fusion, graph_memory as gm, model, pretrain_heads
-from p3nav_jax.layers import CHEAP_CODEGEN
+from p3nav_jax.layers import cheap_jit
 from p3nav_jax.perception import Features
 from p3nav_jax.planner import planner_init, planner_inputs
 from param_fill import fill_params
@@ -62,8 +62,7 @@ def setup():
         cfg = dataclasses.replace(CFG, modular=modular)
         # cheap code generation here and in the gradient-reach tests (qualitative checks of programs that run a
         # few times: XLA's optimisation would be compile time only); not in the float64 finite-difference test
-        fns[modular] = jax.jit(lambda p, g, f, pose, t, cfg=cfg: model.plan(p, g, f, pose, t, cfg),
-                               compiler_options=CHEAP_CODEGEN)
+        fns[modular] = cheap_jit(lambda p, g, f, pose, t, cfg=cfg: model.plan(p, g, f, pose, t, cfg))
     text = make_text(jax.random.key(5), CFG, B)
     # history: one step at pose0, then move onto the first candidate's ghost
     pose0 = jnp.array([[0.5, -1.0, 0.4], [2.0, 1.0, -2.0]])
@@ -230,7 +229,7 @@ def test_planner_gradients_end_to_end(setup):
     """Gradients reach the gates w, v, every planner module and the Model I features; the unused modular
     re-encoders get none."""
     loss, diff = _sap_loss_fn(setup, modular=False)
-    gp, gf = jax.jit(jax.grad(loss, argnums=(0, 1)), compiler_options=CHEAP_CODEGEN)(setup["params"], diff)
+    gp, gf = cheap_jit(jax.grad(loss, argnums=(0, 1)))(setup["params"], diff)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves((gp, gf)))
     for name in ("w", "v"):
         assert abs(float(gp["fusion"][name])) > 0
@@ -245,14 +244,14 @@ def test_modular_cuts_gradient_into_model_one(setup):
     """Modular: the SAP loss is finite and passes exactly zero gradient into every Model I output (so none into
     the decoders), while the re-encoders that replace them do learn."""
     loss, diff = _sap_loss_fn(setup, modular=True)
-    value, gf = jax.jit(jax.value_and_grad(loss, argnums=1), compiler_options=CHEAP_CODEGEN)(setup["params"], diff)
+    value, gf = cheap_jit(jax.value_and_grad(loss, argnums=1))(setup["params"], diff)
     assert np.isfinite(float(value))
     for f in FLOAT_FIELDS:
         assert not np.asarray(gf[f]).any(), f
     cfg = dataclasses.replace(CFG, modular=True)
     feats = make_features(jax.random.key(6), cfg, B)
     probe = lambda mp: sum(jnp.sum(jnp.sin(x)) for x in planner_inputs({**setup["params"], "modular": mp}, feats, cfg))
-    g = jax.jit(jax.grad(probe), compiler_options=CHEAP_CODEGEN)(setup["params"]["modular"])
+    g = cheap_jit(jax.grad(probe))(setup["params"]["modular"])
     for name in ("obj", "map", "wp", "scene", "map_pos", "wp_pos"):
         assert _nonzero(g[name]), name
 
