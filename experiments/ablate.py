@@ -8,7 +8,7 @@ family (`train.family`; SynREVERIE with the discrete environment), through the t
 family (`experiments.evaluate.evaluate_split`, argmax, the evaluation split) and the table is written in the
 paper's layout (`experiments.tables.format_ablation`).
 
-A seed is the top-level training `seed` (initialisation, episode sampling, dropout) only: every seed of a variant
+A seed is the top-level training `seed` (initialisation, mini-batch draws, dropout) only: every seed of a variant
 trains and is evaluated on the same data (data.episode_seed; one dataset folder, see data_name), as seeds are in
 the paper's setting of one fixed benchmark. Values are means over seeds of the per-seed means over episodes;
 intervals are 95 % two-level percentile bootstraps (resample seeds, then episodes within each drawn seed), so
