@@ -25,7 +25,7 @@ bench() {  # share-of-LIMIT (percent), name, args...
   [ "$budget" -le 10 ] && { echo "$name: skipped (no time left)"; return; }
   echo "== $name (budget $budget s)"
   timeout "$budget" python3 -m experiments.bench "$name" --config "$CONFIG" --out "$OUT/bench_$name.json" "$@" 2>&1 \
-    | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/bench_$name.log"
+    | drop_warp_noise | tee "$OUT/bench_$name.log"
 }
 BENCHES=${BENCHES:-perception upsample env}
 on() { case " $BENCHES " in *" $1 "*) return 0;; esac; return 1; }

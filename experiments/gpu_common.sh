@@ -5,6 +5,8 @@
 #                and the card's name in the log.
 #   gpu_xla_env: XLA without GEMM autotuning or Triton GEMM fusions; the compile cache in the working tree
 #                (git-ignored: a warm machine keeps it between calls).
+#   drop_warp_noise: a filter for logs: MJX prints a line per process on failing to import the optional warp
+#                backend, which nothing here uses.
 gpu_install() {
   # a CPU try runs in the project's virtual environment, whose python3 has the packages
   if [ -n "${NO_INSTALL:-}" ] && [ -x .venv/bin/python3 ]; then export PATH=$PWD/.venv/bin:$PATH; fi
@@ -17,4 +19,7 @@ gpu_install() {
 gpu_xla_env() {
   export XLA_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false"
   export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache_gpu
+}
+drop_warp_noise() {
+  grep -v -i "import warp\|mujoco_warp"
 }

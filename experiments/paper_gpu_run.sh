@@ -50,7 +50,7 @@ D="--set data.train_houses=${TRAIN_HOUSES:-16} --set data.val_unseen_houses=${VA
 # The build runs on the host CPU (its worker processes would each claim GPU memory otherwise) and so gives the same
 # files as a CPU machine's build.
 JAX_PLATFORMS=cpu python3 -m experiments.build_dataset --config "$CONFIG" $D --workers 16 2>&1 \
-  | grep -v -i "import warp\|mujoco_warp" > "$OUT/build.log"
+  | drop_warp_noise > "$OUT/build.log"
 [ "${PIPESTATUS[0]}" = 0 ] || { tail -20 "$OUT/build.log"; exit 1; }
 echo "data built at $(( $(date +%s) - T0 )) s"
 gpu_xla_env
@@ -66,7 +66,7 @@ timeout "$REM" python3 -m experiments.train --config "$CONFIG" $D --out "$RUN" -
   --set train.ckpt_every=100000 \
   --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 \
   --set eval.train_baselines="(${BASELINES-expert})" --set eval.pictures=1 --set eval.log_steps=true --set eval.plan_quorum=0 \
-  2>&1 | grep -v -i "import warp\|mujoco_warp" | tee "$OUT/train.log"
+  2>&1 | drop_warp_noise | tee "$OUT/train.log"
 # Everything but the checkpoints (a paper checkpoint is 650 MB). The device tool returns at most 8 files, so the
 # tables, summary, loss curves and picture strip come back as files and the rest of the run directory as one tar.
 mkdir -p "$OUT/run"
@@ -75,7 +75,7 @@ for f in summary.json loss_curves.png eval.md; do
 done
 STRIP=$(ls "$RUN"/pictures/*.png 2>/dev/null | head -1)
 [ -n "$STRIP" ] && cp "$STRIP" "$OUT/run/"
-tar -C "$RUN" -cf "$OUT/run/rest.tar" --exclude=checkpoints --exclude=pretrained --exclude="pictures/*.png" \
+tar -C "$RUN" -cf "$OUT/run/rest.tar" --exclude="pictures/*.png" \
   $(cd "$RUN" && ls -d config.json run.json train.jsonl pictures 2>/dev/null)
 ls -la "$RUN" "$RUN/checkpoints" "$OUT/run" 2>/dev/null
 echo "script done at $(( $(date +%s) - T0 )) s"
