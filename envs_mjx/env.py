@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from p3nav_jax.observation import Observation
+
 from . import mjcf
 from .config import EnvConfig
 from .render import render_panorama
@@ -73,17 +75,6 @@ class State(NamedTuple):
     def path_mask(self) -> jax.Array:
         """(L,) bool: valid rows of `path`."""
         return jnp.arange(self.path.shape[-2]) < self.path_len[..., None]
-
-
-class Obs(NamedTuple):
-    """rgb (K, H, W, 3) float32 [0, 1]; depth (K, H, W) z-depth metres; depth_norm (K, H, W) [0, 1];
-    semantic, instance (K, H, W) int32 (-1 = none); pose (3,) (x, y, yaw)."""
-    rgb: jax.Array
-    depth: jax.Array
-    depth_norm: jax.Array
-    semantic: jax.Array
-    instance: jax.Array
-    pose: jax.Array
 
 
 class Walk(NamedTuple):
@@ -244,14 +235,20 @@ class NavEnv:
         return state._replace(data=d, pose=jnp.where(moves, pose, state.pose), path=path, path_len=path_len,
                               step_count=step_count, done=done, collided=collided)
 
-    def observe(self, state: State, episode: EpisodeArrays | None = None) -> Obs:
-        """Panoramic observation at the state's pose (the agent's own body is invisible)."""
+    def render(self, state: State, episode: EpisodeArrays | None = None) -> dict:
+        """Every buffer of the panorama at the state's pose (the agent's own body is invisible): rgb (K, H, W, 3)
+        float32 [0, 1]; depth (K, H, W) z-depth metres; depth_norm (K, H, W) [0, 1]; semantic, instance
+        (K, H, W) int32 (-1 = none), the ground truth beside what the agent sees (`render.render_panorama`)."""
         episode = state.episode if episode is None else episode
-        m = self.model(episode)
-        out = render_panorama(m, state.data, state.pose, self.cfg.render, self.cfg.agent.camera_height,
-                              episode.geom_class, episode.geom_object, bodyexclude=self.agent_body)
-        return Obs(rgb=out["rgb"], depth=out["depth"], depth_norm=out["depth_norm"], semantic=out["semantic"],
-                   instance=out["instance"], pose=state.pose)
+        return render_panorama(self.model(episode), state.data, state.pose, self.cfg.render,
+                               self.cfg.agent.camera_height, episode.geom_class, episode.geom_object,
+                               bodyexclude=self.agent_body)
+
+    def observe(self, state: State, episode: EpisodeArrays | None = None) -> Observation:
+        """What the agent sees: the panorama's rgb and depth and its pose (`p3nav_jax.observation.Observation`,
+        unbatched; `jax.vmap(env.observe)` gives the model's batched input)."""
+        out = self.render(state, episode)
+        return Observation(rgb=out["rgb"], depth=out["depth"], pose=state.pose)
 
     def teleport(self, state: State, xy: jax.Array, yaw: jax.Array) -> State:
         """Discrete mode: put the agent at (xy, yaw) (one step, appended to the path); no-op when done."""

@@ -1,39 +1,48 @@
-"""Experts: the geodesic oracle that labels waypoint choices, and ideal low-level actions along a path.
+"""The expert: the geodesic oracle that labels the planner's choices, and ideal low-level actions along a path.
 
-`best_candidate` runs inside jit (student-forcing labels per planning step). `reference_actions` is host
-code that builds VLN-CE ground-truth action files ({split}_gt.json.gz: locations, forward_steps, actions
+`expert_node` runs inside jit (teacher-forcing actions and labels per planning step, pretraining's SAP target).
+`reference_actions` is host code that builds VLN-CE ground-truth action files ({split}_gt.json.gz: locations, forward_steps, actions
 with 0 stop, 1 forward, 2 left, 3 right) with the same action semantics as `envs_mjx.env`.
 """
 from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .config import AgentConfig
-from .env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from .env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeArrays
+from .navgraph import geodesic_lookup
 
 
-def best_candidate(candidates, cand_mask, field, origin, resolution, current_xy, success_distance: float = 3.0):
-    """(index () int32, stop () bool): the valid candidate (P, 2) with the smallest geodesic distance to
-    the goal of `field` (Hg, Wg) (navgraph conventions: origin (2,), resolution), and whether the expert
-    says STOP: the agent at current_xy (2,) is already inside the success radius (geodesic distance
-    <= success_distance, the comparison of p3nav_jax.metrics.within_success (ETPNav)). With no valid
-    candidate: index -1, stop True.
-    Jittable and vmappable."""
-    from .navgraph import geodesic_lookup
-    candidates = jnp.asarray(candidates)
-    if candidates.ndim != 2 or candidates.shape[-1] != 2:
-        raise ValueError(f"candidates: expected (P, 2) xy, got {candidates.shape}")
-    cand_mask = jnp.asarray(cand_mask, bool)
-    d = geodesic_lookup(field, origin, resolution, candidates)
-    d = jnp.where(cand_mask, d, jnp.inf)
-    idx = jnp.argmin(d).astype(jnp.int32)
-    any_valid = jnp.any(cand_mask)
-    here = geodesic_lookup(field, origin, resolution, jnp.asarray(current_xy))
-    stop = (here <= success_distance) | ~any_valid
-    return jnp.where(any_valid, idx, -1), stop
+def node_geodesics(graph, episode: EpisodeArrays) -> jax.Array:
+    """(B, N) geodesic metres from every slot of the agents' graphs (p3nav_jax GraphMemory, batched) to the goal."""
+    return jax.vmap(geodesic_lookup)(episode.field, episode.field_origin, episode.field_resolution, graph.pos)
+
+
+def expert_node(graph, allowed: jax.Array, episode: EpisodeArrays, pose_xy: jax.Array, stop_radius: float,
+                success_radius: float) -> jax.Array:
+    """The expert's choice (B,) int32 (0 = STOP) on the agent's own graph memory (batched GraphMemory).
+
+    Among the choosable ghosts v (allowed (B, N): STOP and the reachable unvisited ghosts, the planner's
+    `allowed`), the one minimising d(cur, v) + d(v, goal): d(cur, v) the path length on the agent's graph (what
+    executing v costs), d(v, goal) the geodesic distance of v's position to the goal (the episode's distance
+    field; the sampled-rollout labels of ETPNav / BEVBert, docs/reference.md). STOP when the agent at pose_xy
+    (B, 2) is within stop_radius of the goal (geodesic), when no ghost is choosable, or when it is inside
+    success_radius and no ghost is closer to the goal than where it stands."""
+    graph = jax.lax.stop_gradient(graph)
+    n = graph.valid.shape[-1]
+    d_goal = node_geodesics(graph, episode)                                             # (B, N)
+    d_cur = jnp.take_along_axis(graph.dist, graph.cur[:, None, None], 1)[:, 0]          # (B, N) graph path length
+    ghost = allowed.astype(bool) & graph.valid & ~graph.visited & (jnp.arange(n) != STOP)
+    cost = jnp.where(ghost, d_cur + d_goal, jnp.inf)
+    best = jnp.argmin(cost, -1).astype(jnp.int32)
+    here = jax.vmap(geodesic_lookup)(episode.field, episode.field_origin, episode.field_resolution, pose_xy)
+    closest_ghost = jnp.where(ghost, d_goal, jnp.inf).min(-1)
+    stop = ((here <= stop_radius) | ~ghost.any(-1) | ((here <= success_radius) & (closest_ghost >= here)))
+    return jnp.where(stop, STOP, best).astype(jnp.int32)
 
 
 def _free_segment(navgraph, a, b) -> bool:

@@ -37,7 +37,7 @@ from typing import Callable
 import numpy as np
 
 from .configs import Config, derive, get_config, to_dict
-from .rollout import FAMILIES, TABLE_METRICS, canonical_family
+from .eval_data import FAMILIES, TABLE_METRICS, canonical_family
 from .tables import format_ablation, results_to_json
 
 __all__ = ["TABLES", "variants", "family_config", "seed_config", "data_name", "two_level_bootstrap", "summarise",
@@ -128,23 +128,16 @@ def summarise(per_seed_records: list[dict], family: str, n_boot: int = 1000, see
 
 # ---------------------------------------------------------------------------------------------- runner
 def resolve_train_fn() -> Callable:
-    """train_fn(cfg, out_dir) -> checkpoint path over the training helper's entry point
-    `experiments.train.run_training(cfg, out_dir, resume=..., evaluate=...)`: without its own end-of-run evaluation
-    (the runner evaluates), resuming a run folder that already holds checkpoints (an interrupted or finished
+    """train_fn(cfg, out_dir) -> checkpoint path over `experiments.train.run_training`: without its own end-of-run
+    evaluation (the runner evaluates), resuming a run folder that already holds checkpoints (an interrupted or finished
     ablation continues instead of starting over)."""
-    try:
-        from . import train as train_mod
-    except ImportError as e:
-        raise RuntimeError(f"experiments.train is not importable ({e}); the ablation runner needs "
-                           "run_training(cfg, out_dir) -> checkpoint path") from e
-    fn = getattr(train_mod, "run_training", None)
-    if fn is None:
-        raise RuntimeError("experiments.train has no run_training(cfg, out_dir) -> checkpoint path")
     from p3nav_jax.checkpoint import list_checkpoints
+
+    from .train import run_training
 
     def train_fn(cfg, out_dir):
         resume = bool(list_checkpoints(Path(out_dir) / "checkpoints"))
-        return fn(cfg, out_dir, resume=resume, evaluate=False)
+        return run_training(cfg, out_dir, resume=resume, evaluate=False)
     return train_fn
 
 

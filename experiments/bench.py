@@ -326,7 +326,8 @@ def _run_schedule(args) -> dict:
     each planning quorum (a traced argument: one program): seconds per batch, planning rounds, loop iterations,
     and a check that every quorum gave every episode the same path."""
     from experiments import evaluate as EV
-    from experiments import rollout as R
+    from experiments import eval_data as D
+        from experiments import rollout as R
     from experiments.configs import get_config
     from p3nav_jax import model as M
     cfg = get_config(args.config, args.set)
@@ -334,8 +335,8 @@ def _run_schedule(args) -> dict:
     policies = [p for p in args.policies.split(",") if p]
     if not quorums or not policies:
         raise SystemExit("--quorums and --policies: expected comma-separated non-empty lists")
-    fam = R.canonical_family(args.family)
-    if fam in R.DISCRETE_FAMILIES:
+    fam = D.canonical_family(args.family)
+    if fam in D.DISCRETE_FAMILIES:
         raise SystemExit(f"--family {args.family}: discrete mode teleports, its schedule has nothing to compare")
     prep = EV.prepare(cfg, args.split, args.data)
     eps = EV._family_episodes(cfg, prep, fam)[:cfg.eval.batch_size]
@@ -416,8 +417,8 @@ def _flat_adamw(cfg, params, mu, nu, grads, step, loss):
 
 
 def _compile_and_time(fn, args, repeats):
-    """(make_train.compile_timed's times with 'hlo_lines' and 'call_s', the compiled function's output)."""
-    from experiments.make_train import compile_timed
+    """(compile_timing.compile_timed's times with 'hlo_lines' and 'call_s', the compiled function's output)."""
+    from experiments.compile_timing import compile_timed
     compiled, times = compile_timed(jax.jit(fn), args, count_lines=True)
     _, run, out = _timed(compiled, *args, repeats=repeats)
     return {**times, "call_s": run}, out
@@ -540,6 +541,7 @@ def perception_inputs(cfg, batch: int, seed: int = 0):
     Ng = cfg.env.scene.max_objects object targets and Pg = cfg.model.num_waypoints waypoint targets, each with
     its first half valid (the kernels' shapes, not their values, set the time)."""
     from p3nav_jax import perception as P
+    from p3nav_jax.observation import Observation
     from p3nav_jax.waypoint_decoder import heatmap_target
 
     m, r = cfg.model, cfg.env.render
@@ -548,8 +550,8 @@ def perception_inputs(cfg, batch: int, seed: int = 0):
     ng, pg = cfg.env.scene.max_objects, m.num_waypoints
     first_half = lambda n: jnp.broadcast_to(jnp.arange(n) < max(n // 2, 1), (batch, n))
     wp, wm = f32(rng.uniform(-3, 3, (batch, pg, 2))), first_half(pg)
-    obs = P.Observation(rgb=f32(rng.uniform(size=(batch, r.num_views, r.height, r.width, 3))),
-                        depth=f32(rng.uniform(0.3, r.max_depth, (batch, r.num_views, r.height, r.width))))
+    obs = Observation(rgb=f32(rng.uniform(size=(batch, r.num_views, r.height, r.width, 3))),
+                      depth=f32(rng.uniform(0.3, r.max_depth, (batch, r.num_views, r.height, r.width))))
     tg = P.Targets(obj_cls=jnp.asarray(rng.integers(0, m.num_object_classes, (batch, ng))),
                    obj_box=f32(rng.uniform(0.2, 2, (batch, ng, 7))), obj_mask=first_half(ng),
                    map_latent=f32(rng.normal(size=(batch, m.map_latent_dim))), wp_heatmap=heatmap_target(wp, wm, m),

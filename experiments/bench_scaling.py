@@ -25,7 +25,7 @@ import numpy as np
 
 from .bench_train import _NO_POISON, _setup, _timed
 from .configs import add_config_arguments
-from .make_train import compile_timed
+from .compile_timing import compile_timed
 
 __all__ = ["measure", "format_scaling", "main"]
 

@@ -101,7 +101,7 @@ def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
 
 def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, variants=({},), setup_times=None) -> dict:
     """Compile once per variant of XLA options (the first is the one timed; iters=0: compile only)."""
-    from .make_train import compile_timed
+    from .compile_timing import compile_timed
     compiles = []
     for k, opts in enumerate(variants):
         c, times = compile_timed(jitted, (state, data, *args), opts, count_lines=True,

@@ -37,6 +37,8 @@ from envs_mjx.episodes import SPLITS
 from p3nav_jax import metrics as MT
 from p3nav_jax import model as M
 
+from . import eval_data as D
+from . import eval_policies as EP
 from . import rollout as R
 from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
@@ -91,12 +93,12 @@ def _world_xy(points) -> np.ndarray:
 
 
 def load_episodes(cfg, split: str, family: str, root=None, max_episodes: int = 0,
-                  house_rows: dict | None = None) -> list[R.HostEpisode]:
+                  house_rows: dict | None = None) -> list[D.HostEpisode]:
     """The episodes of one family and split as HostEpisodes (world frame): environment arrays with the geodesic
     field to the goal, the gt file's dense locations (nDTW reference), the expert's shortest viewpoint path,
     the navigation graph, REVERIE success viewpoints and the object centres. house_rows: scene_id -> row of
     stacked target tables (external waypoints)."""
-    fam = R.canonical_family(family)
+    fam = D.canonical_family(family)
     if split not in SPLITS:
         raise ValueError(f"split = {split!r}: expected one of {SPLITS}")
     root = data_root(cfg, root)
@@ -139,7 +141,7 @@ def load_episodes(cfg, split: str, family: str, root=None, max_episodes: int = 0
             success = np.zeros(V, bool)
             for v in ep.extra.get("success_viewpoints", []):
                 success[int(v)] = True
-            out[str(ep.episode_id)] = R.HostEpisode(
+            out[str(ep.episode_id)] = D.HostEpisode(
                 episode_id=str(ep.episode_id), family=fam, scene_id=scene_id, instruction=ep.instruction_text,
                 arrays=arrays, ref_path=dense, ref_viewpoints=ref_vp_xy, expert_path=np.asarray(expert, np.float64),
                 shortest=float(ep.geodesic_distance), viewpoints=vps, vp_mask=vmask, adjacency=adj,
@@ -208,10 +210,10 @@ def load_params(cfg, checkpoint) -> tuple[Any, dict]:
 def aggregate_family(family: str, per_episode: dict[str, np.ndarray], n_boot: int = 1000, seed: int = 0) -> dict:
     """Means of the family's metrics over episodes (host), plus 95 % bootstrap intervals for SR and SPL
     ('sr_ci', 'spl_ci') and the episode count 'n'."""
-    fam = R.canonical_family(family)
+    fam = D.canonical_family(family)
     agg = MT.aggregate(per_episode)
     n = len(next(iter(per_episode.values())))
-    out = {k: agg[k] for k in R.TABLE_METRICS[fam]}
+    out = {k: agg[k] for k in D.TABLE_METRICS[fam]}
     out["path_length"] = agg.get("path_length", float("nan"))
     for k in ("sr", "spl"):
         out[f"{k}_ci"] = list(MT.bootstrap_ci(per_episode[k], n_boot=n_boot, seed=seed))
@@ -222,7 +224,7 @@ def aggregate_family(family: str, per_episode: dict[str, np.ndarray], n_boot: in
 def _episode_records(fam: str, batches, record: bool) -> list[dict]:
     recs = []
     for chunk, out in batches:
-        m = R.family_metrics(fam, out.metrics)
+        m = D.family_metrics(fam, out.metrics)
         for i, e in enumerate(chunk):
             n = int(out.path_len[i])
             rec = {"episode_id": e.episode_id, "family": fam, "scene_id": e.scene_id,
@@ -247,18 +249,18 @@ class Prepared(NamedTuple):
     split: str
     max_episodes: int
     episodes: dict
-    sizes: R.Sizes
+    sizes: D.Sizes
     spec: R.RolloutSpec
     tables: Any
     house_rows: Any
 
 
-def split_sizes(cfg, root: Path, split: str, tokenize, max_episodes: int = 0) -> R.Sizes:
+def split_sizes(cfg, root: Path, split: str, tokenize, max_episodes: int = 0) -> D.Sizes:
     """Batch Sizes covering every family's episodes of a split, from the episode files and house occupancy shapes
     alone (no geodesic fields are computed)."""
     houses = _houses(root, cfg.env.scene)
     hw, ref, texts = [], [2], []
-    for fam in R.FAMILIES:
+    for fam in D.FAMILIES:
         try:
             eps, _, gt = ds.load_split(root, fam, split)
         except FileNotFoundError:
@@ -275,19 +277,19 @@ def split_sizes(cfg, root: Path, split: str, tokenize, max_episodes: int = 0) ->
         raise ValueError(f"split {split!r}: no episodes in {root}")
     counts = [int(m.sum()) for m in tokenize(texts, None)[1]]
     V = cfg.env.scene.max_viewpoints
-    return R.Sizes((R._round_up(max(h for h, _ in hw), 32), R._round_up(max(w for _, w in hw), 32)),
-                   R._round_up(max(ref), 32), V, min(R._round_up(max(counts), 32), cfg.model.text_max_positions),
+    return D.Sizes((D.round_up(max(h for h, _ in hw), 32), D.round_up(max(w for _, w in hw), 32)),
+                   D.round_up(max(ref), 32), V, min(D.round_up(max(counts), 32), cfg.model.text_max_positions),
                    V, cfg.env.scene.max_objects)
 
 
-def merge_sizes(*sizes: R.Sizes) -> R.Sizes:
+def merge_sizes(*sizes: D.Sizes) -> D.Sizes:
     """Elementwise maximum: one set of batch shapes (one compiled program) for several splits."""
-    return R.Sizes((max(s.field_hw[0] for s in sizes), max(s.field_hw[1] for s in sizes)),
-                   *(max(getattr(s, f) for s in sizes) for f in R.Sizes._fields[1:]))
+    return D.Sizes((max(s.field_hw[0] for s in sizes), max(s.field_hw[1] for s in sizes)),
+                   *(max(getattr(s, f) for s in sizes) for f in D.Sizes._fields[1:]))
 
 
 def prepare(cfg, split: str, root=None, max_episodes: int | None = None, record: bool = False,
-            tokenize=None, sizes: R.Sizes | None = None) -> Prepared:
+            tokenize=None, sizes: D.Sizes | None = None) -> Prepared:
     """The shared part of evaluating one split (see Prepared); `sizes` may only enlarge the split's own."""
     if split not in SPLITS:
         raise ValueError(f"split = {split!r}: expected one of {SPLITS}")
@@ -298,12 +300,12 @@ def prepare(cfg, split: str, root=None, max_episodes: int | None = None, record:
     sizes = own if sizes is None else merge_sizes(own, sizes)
     tables, rows = None, None
     if cfg.model.external_waypoints:
-        sids = [e.scene_id for fam in R.FAMILIES for e in ds.load_split(root, fam, split)[0]]
+        sids = [e.scene_id for fam in D.FAMILIES for e in ds.load_split(root, fam, split)[0]]
         tables, rows = _load_tables(cfg, root, sids)
-    return Prepared(root, split, max_episodes, {}, sizes, R.rollout_spec(cfg, R.FAMILIES, record), tables, rows)
+    return Prepared(root, split, max_episodes, {}, sizes, R.rollout_spec(cfg, D.FAMILIES, record), tables, rows)
 
 
-def _family_episodes(cfg, prep: Prepared, fam: str) -> list[R.HostEpisode]:
+def _family_episodes(cfg, prep: Prepared, fam: str) -> list[D.HostEpisode]:
     if fam not in prep.episodes:
         prep.episodes[fam] = load_episodes(cfg, prep.split, fam, prep.root, prep.max_episodes, prep.house_rows)
     return prep.episodes[fam]
@@ -331,7 +333,7 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
         records: one dict per episode: episode_id, metrics, path (T, 3) world poses, stopped, planning_steps,
         actions, pred_object, target_object, final_vp, instruction [, trace, records]).
     """
-    fam = R.canonical_family(family)
+    fam = D.canonical_family(family)
     tokenize = make_tokenizer(cfg)
     prep = prepared or prepare(cfg, split, root, max_episodes, record, tokenize)
     _check_prepared(prep, split, record)
@@ -373,7 +375,7 @@ def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, r
     tokenize = make_tokenizer(cfg)
     prep = prepared or prepare(cfg, split, root, record=record, tokenize=tokenize)
     _check_prepared(prep, split, record)
-    episodes = _family_episodes(cfg, prep, R.canonical_family(family))[:cfg.eval.batch_size]
+    episodes = _family_episodes(cfg, prep, D.canonical_family(family))[:cfg.eval.batch_size]
     if episodes:
         R.run_batches(cfg, baseline_params(cfg), episodes, "random", prep.spec, prep.sizes, tokenize, prep.tables,
                       limit=1, log_steps=False)
@@ -382,7 +384,7 @@ def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, r
 
 def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "reverie"), policies=("model",), *,
              root=None, max_episodes: int | None = None, record: bool = False, key=None, progress: bool = False,
-             name_of: Callable[[str], str] | None = None, sizes: R.Sizes | None = None,
+             name_of: Callable[[str], str] | None = None, sizes: D.Sizes | None = None,
              prepared: Prepared | None = None) -> tuple[dict, dict]:
     """Every (policy, family) of one split through ONE compiled program (`sizes`: see prepare; `prepared`: a
     `prepare(...)` of this split to use instead of making one, e.g. when the caller draws pictures after).
@@ -394,7 +396,7 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
     for policy in policies:
         row = name_of(policy)
         for f in families:
-            fam = R.canonical_family(f)
+            fam = D.canonical_family(f)
             if not _family_episodes(cfg, prep, fam):
                 continue
             m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
@@ -462,10 +464,10 @@ def _policies(text: str) -> list[str]:
     out = []
     for p in text.split(","):
         p = p.strip()
-        out += {"baselines": ["random", "forward", "expert"], "all": list(R.POLICIES)}.get(p, [p])
+        out += {"baselines": ["random", "forward", "expert"], "all": list(EP.POLICIES)}.get(p, [p])
     for p in out:
-        if p not in R.POLICY_ID:
-            raise SystemExit(f"--policy {p!r}: expected one of {', '.join(R.POLICIES)}, baselines or all")
+        if p not in EP.POLICY_ID:
+            raise SystemExit(f"--policy {p!r}: expected one of {', '.join(EP.POLICIES)}, baselines or all")
     return out
 
 
@@ -474,7 +476,7 @@ def main(argv=None) -> dict:
     from .configs import get_config
     cfg = get_config(args.config, args.set)
     splits = [x.strip() for x in (args.split or cfg.eval.split).split(",") if x.strip()]
-    families = list(R.FAMILIES) if args.family == "all" else [R.canonical_family(f) for f in args.family.split(",")]
+    families = list(D.FAMILIES) if args.family == "all" else [D.canonical_family(f) for f in args.family.split(",")]
     policies = _policies(args.policy)
     if "model" in policies:
         if args.checkpoint is None:

@@ -18,7 +18,7 @@ losses computed per episode and step. Then ONE auxiliary task per mini-batch, dr
 `train.task_*` weights and selected with `lax.switch` (a single compiled program; only the chosen branch runs):
   MLM  BERT masking of the instruction, decoded with cross-attention to the BEV B of one random step of the path;
   SAP  cross-entropy of the global / local / fused scores against the expert's node at every step
-       (the expert of `finetune_rollout`; its scores are computed along the path anyway);
+       (`envs_mjx.expert.expert_node`; its scores are computed along the path anyway);
   OG   (SynREVERIE only) cross-entropy of the object logits at the last pose against the target object's query:
        the query whose predicted centre is nearest the target's centre, minus the log-probability of its class
        (a one-object version of the detection matching cost).
@@ -34,41 +34,41 @@ respect to params['planner'] only, AdamW at train.finetune_lr with the trainable
 the backbone, the intermediate modules, the text encoder and the pretraining heads stay bit-identical.
 
 Safety: a step whose loss or gradient norm is not finite returns the input state unchanged (and `finite` False
-in its metrics; `adamw_update(guard=loss)`), so the trainer can stop with the last good parameters.
+in its metrics; `adamw_update(guard=loss)`), so the trainer can stop with the last good parameters. The steps'
+`poison` argument (`fault_injection`) makes a chosen term NaN at a chosen iteration, to test that path.
 """
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx import agent_env
 from envs_mjx.env import NavEnv, make_env
+from envs_mjx.expert import expert_node
 from envs_mjx.targets import batch_targets, target_spec
 from p3nav_jax import model as model_lib
 from p3nav_jax import text as text_lib
+from p3nav_jax.bev_encoder import split_key
 from p3nav_jax.config import OptimConfig
 from p3nav_jax.optim import adamw_init, adamw_update, trainable_mask
 from p3nav_jax.perception import Targets, intermediate_losses
 from p3nav_jax.pretrain_heads import mlm_loss, og_loss, sap_loss
 
 from . import parallel
-from .finetune_rollout import agent_obs, expert_node, finetune_rollout, model_observe
+from .fault_injection import FINETUNE_TERMS, INTERMEDIATE_TERMS, PRETRAIN_TERMS, inject_nan
+from .finetune_rollout import finetune_rollout
 from .train_data import TrainData, episode_batch
 
 __all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "pretrain_optim",
-           "finetune_optim", "poison_array", "PRETRAIN_TERMS", "FINETUNE_TERMS", "ground_truth_poses", "og_target",
-           "per_example_intermediate", "sample_indices", "compile_timed"]
+           "finetune_optim", "ground_truth_poses", "og_target", "per_example_intermediate", "sample_indices"]
 
 TASKS = ("mlm", "sap", "og", "none")
 PERCEPTION_MODULES = (("perception", "backbone"), ("perception", "bev_encoder"), ("perception", "object_decoder"),
                       ("perception", "map_decoder"))
-INTERMEDIATE_TERMS = ("depth", "obj_cls", "obj_box", "map", "waypoint", "scene")
-PRETRAIN_TERMS = ("total", "intermediate") + INTERMEDIATE_TERMS + ("aux", "sap")
-FINETUNE_TERMS = ("total", "ce_teacher", "ce_student")
 
 
 class TrainFns(NamedTuple):
@@ -142,31 +142,6 @@ def _full_total(losses: dict, cfg) -> jax.Array:
             + cfg.loss_w_scene * losses["scene"])
 
 
-def poison_array(tcfg, phase: str) -> np.ndarray:
-    """The steps' `poison` argument from train.debug_nan_iter / debug_nan_term: int32 (iteration, term index
-    into PRETRAIN_TERMS or FINETUNE_TERMS), (-1, -1) for none. A runtime argument rather than a compiled-in
-    constant, so a fault-injection run executes the very program of a normal run."""
-    terms = PRETRAIN_TERMS if phase == "pretrain" else FINETUNE_TERMS
-    if tcfg.debug_nan_iter < 0:
-        return np.array([-1, -1], np.int32)
-    if tcfg.debug_nan_term not in terms:
-        if tcfg.debug_nan_term in PRETRAIN_TERMS + FINETUNE_TERMS:
-            return np.array([-1, -1], np.int32)
-        raise ValueError(f"train.debug_nan_term = {tcfg.debug_nan_term!r}: expected one of "
-                         f"{sorted(set(PRETRAIN_TERMS + FINETUNE_TERMS))}")
-    return np.array([tcfg.debug_nan_iter, terms.index(tcfg.debug_nan_term)], np.int32)
-
-
-def _poison(terms: dict, names: tuple, it, poison, only: tuple | None = None) -> dict:
-    """Multiply term `names[poison[1]]` by NaN at iteration poison[0] (fault injection for the non-finite
-    guard's tests); only the keys in `only` (default: all) that are present in `terms` are touched."""
-    out = dict(terms)
-    for k, name in enumerate(names):
-        if name in out and (only is None or name in only):
-            out[name] = out[name] * jnp.where((it == poison[0]) & (poison[1] == k), jnp.nan, 1.0)
-    return out
-
-
 # ----------------------------------------------------------------------------------------------- make_train
 def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
     """Pure training functions for `cfg` (experiments.configs.Config). mesh: a `parallel.make_mesh()` mesh
@@ -209,11 +184,13 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
 
     # ------------------------------------------------------------------------------------ pretraining
     def model_step(params, agent, obs, text, key):
-        return model_observe(params, agent, obs, text, mcfg, key=key, train=True)
+        k_pp, k_pl = split_key(key, 2)
+        feats = model_lib.perceive(params, obs, mcfg, key=k_pp, train=True)
+        return model_lib.plan(params, agent, feats, obs.pose, text, mcfg, key=k_pl, train=True)
 
     step_fn = jax.checkpoint(model_step) if tcfg.remat else model_step
 
-    def pretrain_loss(params, episode, extras, tables, key, stage, it, poison):
+    def pretrain_loss(params, episode, extras, tables, key, stage):
         b = extras.tokens.shape[0]
         k_text, k_reset, k_loop, k_task, k_pick, k_mlm = jax.random.split(key, 6)
         text = model_lib.encode_instruction(params, extras.tokens, extras.tok_mask, mcfg, key=k_text, train=True)
@@ -236,7 +213,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
             t, pose, ok, k = xs
             state = jax.vmap(env.teleport)(state, pose[:, :2], pose[:, 2])
-            obs = agent_obs(env, state, cfg, tables, extras.house)
+            obs = agent_env.observation(env, state, cfg, tables, extras.house)
             agent, out = step_fn(params, agent, obs, text, k)
             f = out.features
             targets = Targets(**batch_targets(tables, extras.house, obs.pose, spec))
@@ -286,11 +263,9 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             return jnp.zeros(())
 
         aux = jax.lax.switch(task, [mlm_branch, sap_branch, og_branch, none_branch], None)
-        terms = _poison({**terms, "aux": aux, "sap": sap_means["sap"]}, PRETRAIN_TERMS, it, poison)
-        inter_total = jnp.where(stage == 1, _perception_total(terms, mcfg), _full_total(terms, mcfg))
-        terms = _poison({**terms, "intermediate": inter_total}, PRETRAIN_TERMS, it, poison, only=("intermediate",))
-        total = tcfg.w_intermediate * terms["intermediate"] + terms["aux"]
-        terms = _poison({**terms, "total": total}, PRETRAIN_TERMS, it, poison, only=("total",))
+        terms = {**terms, "aux": aux, "sap": sap_means["sap"]}
+        terms["intermediate"] = jnp.where(stage == 1, _perception_total(terms, mcfg), _full_total(terms, mcfg))
+        terms["total"] = tcfg.w_intermediate * terms["intermediate"] + terms["aux"]
         metrics = {**terms, **{k: v for k, v in sap_means.items() if k != "sap"}, "task": task,
                    "agent_steps": valid.sum().astype(jnp.float32)}
         return terms["total"], metrics
@@ -302,8 +277,8 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         params = state["params"]
         s1, s2, _ = masks_for(params)
         (loss, metrics), grads = jax.value_and_grad(pretrain_loss, has_aux=True)(params, episode, extras,
-                                                                                 data.tables, k_loss, stage, it,
-                                                                                 poison)
+                                                                                 data.tables, k_loss, stage)
+        loss, metrics = inject_nan(loss, metrics, PRETRAIN_TERMS, it, poison)
         later = stage != 1              # leaves that train in stage 2 only; the perception ones train in both
         trainable = jax.tree_util.tree_map(lambda a, b: a if a == b else (later if b else ~later), s1, s2)
         new_params, new_opt, stats = adamw_update(grads, state["opt"], params, p_optim, trainable=trainable,
@@ -315,7 +290,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
     if tw < 0 or sw < 0 or tw + sw <= 0:
         raise ValueError(f"train.teacher_weight / student_weight must be >= 0 with a positive sum, got {tw}, {sw}")
 
-    def finetune_loss(planner_params, frozen, episode, tokens, tok_mask, house, adjacency, tables, key, it, poison):
+    def finetune_loss(planner_params, frozen, episode, tokens, tok_mask, house, adjacency, tables, key):
         b = tokens.shape[0]
         groups = [g for g, wgt in (("teacher", tw), ("student", sw)) if wgt > 0]
         rep = len(groups)
@@ -330,9 +305,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         for i, g in enumerate(groups):
             rows = slice(i * b, (i + 1) * b)
             terms[f"ce_{g}"] = out.ce[:, rows].sum() / jnp.maximum(out.counted[:, rows].sum(), 1)
-        terms = _poison(terms, FINETUNE_TERMS, it, poison)
-        total = sum((tw if g == "teacher" else sw) * terms[f"ce_{g}"] for g in groups)
-        terms = _poison({**terms, "total": total}, FINETUNE_TERMS, it, poison, only=("total",))
+        terms["total"] = sum((tw if g == "teacher" else sw) * terms[f"ce_{g}"] for g in groups)
         succ = (out.final_geodesic <= env.cfg.success_distance) & out.stopped
         metrics = {**terms, "sr_" + groups[-1]: succ[(rep - 1) * b:].mean(),
                    "ne_" + groups[-1]: out.final_geodesic[(rep - 1) * b:].mean(),
@@ -352,49 +325,14 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         _, _, ft = masks_for(params)
         (loss, metrics), g_planner = jax.value_and_grad(finetune_loss, has_aux=True)(
             params["planner"], frozen, episode, extras.tokens, extras.tok_mask, extras.house, extras.adjacency,
-            data.tables, k_loss, it, poison)
+            data.tables, k_loss)
+        loss, metrics = inject_nan(loss, metrics, FINETUNE_TERMS, it, poison)
         grads = {**jax.tree_util.tree_map(jnp.zeros_like, frozen), "planner": g_planner}
         new_params, new_opt, stats = adamw_update(grads, state["opt"], params, f_optim, trainable=ft, guard=loss)
         return {"params": new_params, "opt": new_opt, "key": key}, {**metrics, **stats}
 
     return TrainFns(init=init, pretrain_step=pretrain_step, finetune_init=finetune_init, finetune_step=finetune_step,
                     masks=masks_for, env=env, tasks=TASKS, task_probs=probs)
-
-
-def compile_timed(jitted, args, options: dict | None = None, count_lines: bool = False,
-                  log=None) -> tuple[object, dict]:
-    """Trace, lower and compile `jitted` at `args` (arrays or ShapeDtypeStructs), timing each -> (compiled,
-    {'trace_s', 'lower_s', 'xla_compile_s', 'compile_s' (their sum: what a first call waits), 'xla_options',
-    'memory_gib' (XLA's buffer assignment: arguments, outputs, temporaries; where the backend reports it)} and,
-    with count_lines, 'hlo_lines' (the StableHLO module's size; printing it takes seconds for `paper`, not
-    counted in the times)). options: XLA debug options for `Lowered.compile(compiler_options=...)`. log: called
-    with a line once lowering is done (a run killed during XLA's compile still shows how far it got)."""
-    t0 = time.perf_counter()
-    traced = jitted.trace(*args)
-    t1 = time.perf_counter()
-    lowered = traced.lower()
-    t2 = time.perf_counter()
-    if log is not None:
-        log(f"traced in {t1 - t0:.1f} s, lowered in {t2 - t1:.1f} s; XLA compiling ...")
-    compiled = lowered.compile(compiler_options=options or None)
-    t3 = time.perf_counter()
-    times = {"trace_s": t1 - t0, "lower_s": t2 - t1, "xla_compile_s": t3 - t2, "compile_s": t3 - t0,
-             "xla_options": dict(options or {}), "memory_gib": _memory_gib(compiled)}
-    if count_lines:
-        times["hlo_lines"] = lowered.as_text().count("\n")
-    return compiled, times
-
-
-def _memory_gib(compiled) -> dict:
-    """{'argument', 'output', 'temp'} GiB of a compiled program ({} where the backend does not say): whether a
-    config fits a card is known before its first step runs."""
-    try:
-        m = compiled.memory_analysis()
-    except Exception:                     # noqa: BLE001 - optional per backend
-        return {}
-    if m is None:
-        return {}
-    return {k: round(getattr(m, f"{k}_size_in_bytes") / 2**30, 3) for k in ("argument", "output", "temp")}
 
 
 def jit_steps(fns: TrainFns, mesh=None, donate: bool = False):

@@ -31,7 +31,8 @@ from p3nav_jax import optim
 from p3nav_jax.detection_metrics import bev_map_mar
 from p3nav_jax.object_decoder import boxes_to_bev5
 from p3nav_jax.lss import focal_length
-from p3nav_jax.perception import Observation, Targets, intermediate_losses, perceive_and_predict, perception_init
+from p3nav_jax.observation import Observation
+from p3nav_jax.perception import Targets, intermediate_losses, perceive_and_predict, perception_init
 from p3nav_jax.waypoint_decoder import heatmap_target
 
 LOSSES = ("depth", "obj_cls", "obj_box", "map", "waypoint", "scene")

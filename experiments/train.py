@@ -97,11 +97,8 @@ def _spec(shapes, like):
 
 def _warm_up_eval(cfg):
     """Prepare the end-of-run evaluation's split and compile its program (experiments.evaluate.warm_up)
-    -> (seconds, the Prepared split for `_evaluate`), or None when the evaluation is not in."""
-    try:
-        from .evaluate import prepare, warm_up
-    except ImportError:
-        return None
+    -> (seconds, the Prepared split for `_evaluate`)."""
+    from .evaluate import prepare, warm_up
     t0, record = time.perf_counter(), cfg.eval.pictures > 0
     prep = prepare(cfg, cfg.eval.split, record=record)
     warm_up(cfg, cfg.eval.split, cfg.train.family, record=record, prepared=prep)
@@ -145,8 +142,8 @@ _ROW_NAMES = {"model": "P3Nav", "random": "Random waypoints", "forward": "Forwar
 
 
 def _eval_policies(cfg) -> tuple[str, ...]:
-    """('model', *eval.train_baselines), checked against experiments.rollout.POLICIES."""
-    from .rollout import POLICIES
+    """('model', *eval.train_baselines), checked against experiments.eval_policies.POLICIES."""
+    from .eval_policies import POLICIES
     bad = [b for b in cfg.eval.train_baselines if b not in POLICIES or b == "model"]
     if bad:
         raise ConfigError(f"eval.train_baselines: {bad} are not baselines; expected a tuple of "
@@ -154,14 +151,10 @@ def _eval_policies(cfg) -> tuple[str, ...]:
     return ("model",) + tuple(cfg.eval.train_baselines)
 
 
-def _evaluate(cfg, params, out: Path, log, prepared=None) -> str | None:
-    """The evaluation issue's metric table for the trained family, or a message when it is not in yet
-    (`prepared`: the split as `_warm_up_eval` prepared it, so it is not loaded twice)."""
-    try:
-        from .evaluate import evaluate, format_tables, prepare
-    except ImportError as e:
-        log(f"evaluation is not in yet (experiments.evaluate: {e}); skipping the metric table")
-        return None
+def _evaluate(cfg, params, out: Path, log, prepared=None) -> str:
+    """The metric table of the trained family, written to out/eval.md (`prepared`: the split as `_warm_up_eval`
+    prepared it, so it is not loaded twice)."""
+    from .evaluate import evaluate, format_tables, prepare
     record = cfg.eval.pictures > 0
     prep = prepared or prepare(cfg, cfg.eval.split, record=record)      # shared with the pictures
     results, records = evaluate(cfg, params, cfg.eval.split, families=(cfg.train.family,),
@@ -177,7 +170,7 @@ def _evaluate(cfg, params, out: Path, log, prepared=None) -> str | None:
 
 def _write_pictures(cfg, prep, records: dict, out: Path, log) -> None:
     """Strips of the first eval.pictures model episodes of the end-of-run evaluation (experiments.visualize)."""
-    from .rollout import canonical_family
+    from .eval_data import canonical_family
     from .visualize import write_records
     fam = canonical_family(cfg.train.family)
     recs = records[(_ROW_NAMES["model"], fam)][:cfg.eval.pictures]
@@ -206,7 +199,9 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
     docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch."""
     from .build_dataset import build as build_dataset
-    from .make_train import compile_timed, jit_steps, make_train, poison_array
+    from .compile_timing import compile_timed
+    from .fault_injection import poison_array
+    from .make_train import jit_steps, make_train
     from .train_data import load_train_data
 
     parallel.maybe_initialize_distributed()

@@ -27,7 +27,7 @@ from envs_mjx.scene_types import OBJECT_CLASSES
 from envs_mjx.topdown import draw_topdown, save_png
 
 from . import evaluate as EV
-from . import rollout as R
+from . import eval_data as D
 from .configs import add_config_arguments
 
 __all__ = ["episode_tiles", "render_episode", "write_records", "write_strip", "write_video", "main"]
@@ -41,6 +41,13 @@ _TOPDOWN_MARGIN = 24           # px, draw_topdown's canvas margin
 def _text(img, s, org, scale=0.4, rgb=(20, 20, 20), thick=1):
     cv2.putText(img, s, (int(org[0]), int(org[1])), _FONT, scale, (255, 255, 255), thick + 2, cv2.LINE_AA)
     cv2.putText(img, s, (int(org[0]), int(org[1])), _FONT, scale, rgb, thick, cv2.LINE_AA)
+
+
+def panorama_order(num_views: int) -> np.ndarray:
+    """View indices left to right for a panorama strip with the forward view in the middle (view k looks at
+    yaw 2 pi k / K counter-clockwise, so larger k is further left)."""
+    k = num_views
+    return np.array([(k // 2 - i) % k for i in range(k)])
 
 
 def _fit(img: np.ndarray, h: int, w: int | None = None) -> np.ndarray:
@@ -64,7 +71,7 @@ def _titled(img: np.ndarray, title: str) -> np.ndarray:
 def panorama_panel(rgb: np.ndarray, height: int = 96) -> np.ndarray:
     """rgb (K, h, w, 3) uint8 -> one strip, forward view in the middle, view borders marked."""
     k = rgb.shape[0]
-    views = [_fit(rgb[i], height) for i in R.panorama_order(k)]
+    views = [_fit(rgb[i], height) for i in panorama_order(k)]
     for v in views:
         v[:, -1] = 255
     strip = np.concatenate(views, 1)
@@ -186,7 +193,7 @@ def scores_panel(rec: dict, width: int = 300, height: int = PANEL) -> np.ndarray
     return img
 
 
-def trajectory_panel(scene, navgraph, episode: R.HostEpisode, path_xy, pose, rec: dict, hops, hop_mask,
+def trajectory_panel(scene, navgraph, episode: D.HostEpisode, path_xy, pose, rec: dict, hops, hop_mask,
                      height: int = PANEL) -> np.ndarray:
     """Top-down trajectory so far (red) against the reference path (green), graph nodes and this step's hops."""
     img = draw_topdown(scene, navgraph, agent_pose=pose, path=path_xy, ref_path=episode.ref_viewpoints,
@@ -207,7 +214,7 @@ def trajectory_panel(scene, navgraph, episode: R.HostEpisode, path_xy, pose, rec
 
 
 # ------------------------------------------------------------------------------------------------ tiles
-def episode_tiles(cfg, episode: R.HostEpisode, record: dict, scene, navgraph, min_score: float = 0.3) -> list:
+def episode_tiles(cfg, episode: D.HostEpisode, record: dict, scene, navgraph, min_score: float = 0.3) -> list:
     """One RGB tile per planning step of an evaluated episode (a record from evaluate_split(record=True))."""
     tr, rc = record["trace"], record["records"]
     if not rc:
@@ -287,7 +294,7 @@ def render_episode(cfg, params, episode_id: str, family: str = "r2r", split: str
                    prepared=None) -> tuple[Path, Path, dict]:
     """Evaluate one episode with the model (record=True) and write its PNG strip and MP4.
     -> (png path, mp4 path, the episode's evaluation record)."""
-    fam = R.canonical_family(family)
+    fam = D.canonical_family(family)
     prep = prepared or EV.prepare(cfg, split, root, record=True)
     _, recs = EV.evaluate_split(cfg, params, split, fam, policy="model", record=True, prepared=prep,
                                 episode_ids=[str(episode_id)])
@@ -299,7 +306,7 @@ def write_records(cfg, prep, family: str, records: list[dict], out_dir, min_scor
                   fps: float = 1.0) -> list[tuple[Path, Path]]:
     """PNG strip and MP4 of each model record (evaluate_split(record=True, policy='model')) of `prep`'s split
     -> [(png, mp4)], named episode_{family}_{id}."""
-    fam = R.canonical_family(family)
+    fam = D.canonical_family(family)
     by_id = {e.episode_id: e for e in EV._family_episodes(cfg, prep, fam)}
     houses = EV._houses(prep.root, cfg.env.scene)
     out = Path(out_dir)

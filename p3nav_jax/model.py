@@ -1,22 +1,23 @@
-"""The whole P3Nav agent: parameters, instruction encoding and one planning step.
+"""The whole P3Nav agent: parameters, instruction encoding and the one agent step every caller uses.
 
     params = init(key, cfg)                         {'text', 'perception', 'planner', 'heads': {'mlm', 'og'}}
     text   = encode_instruction(params, tokens, mask, cfg)          once per episode
     state  = init_agent_state(cfg, batch)                           empty graph memory
     state, out = agent_step(params, state, obs, text, cfg, key)     one planning step
 
-One step (`observe` then `act`):
- 1. Model I: `perception.perceive_and_predict` -> Features (candidates in the agent frame).
- 2. `planner.planner_inputs` (end-to-end, or the modular re-encoding) and the node embeddings.
- 3. Graph memory (`graph_memory.graph_step`, vmapped): localise the agent at obs.pose, merge / insert the
-    candidates converted to the world frame, recompute path distances.
- 4. Planner scores (ISG, PFE, GMC, fusion) over STOP and the graph nodes; OG logits over the objects.
- 5. Action: argmax (or a sample) of s_final over STOP and the reachable unvisited ghosts; the target position
-    (world frame; the current pose for STOP) and the hop list on the graph from the current node
-    (`graph_memory.shortest_path`), which the environment executes hop by hop; the target is committed to the
-    graph so that the next step turns the reached ghost into a visited node.
-Teacher forcing / student forcing with expert labels: call `observe`, choose the node (e.g. from
-`state.graph` and the environment's geodesic distances), then `act(state, out, node)`.
+`agent_step` is the composition of three public functions, which pretraining, fine-tuning and evaluation call
+directly where they need to hold something apart (fine-tuning keeps the frozen `perceive` outside the gradient,
+pretraining rematerialises `perceive` + `plan` per step, teacher forcing picks the node itself):
+ 1. `perceive`: Model I (`perception.perceive_and_predict`) -> Features (candidates in the agent frame).
+ 2. `plan`: the planner inputs (end-to-end, or the modular re-encoding) and node embeddings; the graph memory
+    (`graph_memory.graph_step`, vmapped) localises the agent at obs.pose and merges / inserts the candidates
+    converted to the world frame; the planner scores (ISG, PFE, GMC, fusion) over STOP and the graph nodes; the
+    OG logits over the objects.
+ 3. `act(state, out, node)`: the target position (world frame; the current pose for STOP) and the hop list on the
+    graph from the current node (`graph_memory.shortest_path`), which the environment executes hop by hop
+    (`envs_mjx.agent_env`); the target is committed to the graph, so the next step turns the reached ghost into
+    a visited node. `agent_step` chooses the node as the argmax (or a sample) of s_final over STOP and the
+    reachable unvisited ghosts.
 
 Frames: obs.pose = (x, y, yaw) in the world frame (yaw counter-clockwise); the agent frame has x forward, y left
 (`lss`). Everything is batched with a leading B, pure, jittable and vmappable.
@@ -25,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,23 +35,14 @@ from . import text as text_lib
 from .config import ModelConfig
 from .fusion import select_action
 from .graph_memory import STOP, GraphMemory, commit, graph_step, init_graphs, shortest_path
+from .bev_encoder import split_key
 from .layers import Params, init_program
+from .observation import Observation
 from .perception import Features, perceive_and_predict, perception_init
 from .planner import (PlannerScores, embedding_dim, node_embeddings, planner_init, planner_inputs, planner_scores,
                       project_text)
 from .planner_gmc import to_world_frame
 from .pretrain_heads import mlm_init, og_init, og_logits
-
-
-class AgentObs(NamedTuple):
-    """One step's observation. rgb (B, K, H, W, 3) in [0, 1]; depth (B, K, H, W) metres; pose (B, 3) world
-    (x, y, yaw). The optional fields are Model I's (`perception.Observation`)."""
-    rgb: jax.Array
-    depth: jax.Array
-    pose: jax.Array
-    ext_waypoints: Optional[jax.Array] = None
-    ext_waypoint_mask: Optional[jax.Array] = None
-    occupancy: Optional[jax.Array] = None
 
 
 class Instruction(NamedTuple):
@@ -144,7 +136,7 @@ def init_agent_state(cfg: ModelConfig, batch: int) -> AgentState:
     return AgentState(graph=init_graphs(cfg, batch, embedding_dim(cfg)))
 
 
-def _check_obs(obs: Any, text: Instruction, state: AgentState) -> int:
+def _check_obs(obs: Observation, text: Instruction, state: AgentState) -> int:
     if getattr(obs, "pose", None) is None or obs.pose.ndim != 2 or obs.pose.shape[-1] != 3:
         raise ValueError(f"obs.pose must be (B, 3) world (x, y, yaw), got "
                          f"{None if getattr(obs, 'pose', None) is None else obs.pose.shape}")
@@ -160,54 +152,40 @@ def _check_obs(obs: Any, text: Instruction, state: AgentState) -> int:
 
 
 # ------------------------------------------------------------------------------------------- step
-def plan(planner_params: Params, graph: GraphMemory, feats: Features, pose: jax.Array, text: Instruction,
-         cfg: ModelConfig, *, key=None, train: bool = False):
-    """Everything after Model I (steps 2-4 without OG): planner inputs, graph update, scores.
+def perceive(params: Params, obs: Observation, cfg: ModelConfig, *, key=None, train: bool = False) -> Features:
+    """Step 1, Model I on one batch of observations -> Features. params: the whole tree (`init`)."""
+    return perceive_and_predict(params["perception"], obs, cfg, key=key, train=train)
 
-    graph: batched graph before this step; feats: Model I Features; pose (B, 3) world.
-    -> (graph after the update, PlannerInputs, cand_node (B, P), cand_world (B, P, 2), PlannerScores)."""
-    inputs = planner_inputs(planner_params, feats, cfg)
+
+def plan(params: Params, agent_state: AgentState, feats: Features, pose: jax.Array, text: Instruction,
+         cfg: ModelConfig, *, key=None, train: bool = False, with_og: bool = True) -> tuple[AgentState, StepOutput]:
+    """Step 2: everything after Model I. feats: `perceive`'s Features; pose (B, 3) world; with_og False skips the
+    OG head (its logits are zeros; fine-tuning does not train it). The action fields of the output are
+    placeholders until `act`."""
+    k_pl, k_og = split_key(key, 2)
+    pose = pose.astype(jnp.float32)
+    inputs = planner_inputs(params["planner"], feats, cfg)
     here_emb, cand_emb = node_embeddings(inputs, cfg)
     cand_world = to_world_frame(inputs.cand_pos, pose)
     step = jax.vmap(lambda g, p, e, c, m, ce: graph_step(g, p, e, c, m, ce, cfg))
-    graph, cand_node = step(graph, pose[:, :2], here_emb, cand_world, inputs.cand_mask, cand_emb)
-    scores = planner_scores(planner_params, inputs, graph, cand_node, pose, text.feats, text.mask, cfg, key=key,
+    graph, cand_node = step(agent_state.graph, pose[:, :2], here_emb, cand_world, inputs.cand_mask, cand_emb)
+    scores = planner_scores(params["planner"], inputs, graph, cand_node, pose, text.feats, text.mask, cfg, key=k_pl,
                             train=train)
-    return graph, inputs, cand_node, cand_world, scores
-
-
-def step_keys(key):
-    """(perception key, planner key, OG key) of one `observe` call (all None without a key)."""
-    return (None,) * 3 if key is None else tuple(jax.random.split(key, 3))
-
-
-def observe(params: Params, agent_state: AgentState, obs: Any, text: Instruction, cfg: ModelConfig, *, key=None,
-            train: bool = False) -> tuple[AgentState, StepOutput]:
-    """Steps 1-4 of the module docstring: perceive, update the graph, score. The action fields of the output are
-    placeholders until `act`."""
-    _check_obs(obs, text, agent_state)
-    k_pp, k_pl, k_og = step_keys(key)
-    pose = obs.pose.astype(jnp.float32)
-    feats = perceive_and_predict(params["perception"], obs, cfg, key=k_pp, train=train)
-    graph, inputs, cand_node, cand_world, scores = plan(params["planner"], agent_state.graph, feats, pose, text, cfg,
-                                                        key=k_pl, train=train)
-    og = og_logits(params["heads"]["og"], inputs.obj, text.feats, text.mask, cfg, key=k_og, train=train)
-    return AgentState(graph=graph), step_output(feats, graph, inputs, cand_node, cand_world, scores, og, pose)
-
-
-def step_output(feats: Features, graph: GraphMemory, inputs, cand_node, cand_world, scores, og, pose) -> StepOutput:
-    """The StepOutput of `observe` from `plan`'s results, OG logits og (B, N_o) and pose (B, 3); the action fields
-    (node, stop, target_pos, path) are placeholders until `act`."""
+    if with_og:
+        og = og_logits(params["heads"]["og"], inputs.obj, text.feats, text.mask, cfg, key=k_og, train=train)
+    else:
+        og = jnp.zeros(feats.obj.shape[:2])
     b, n = pose.shape[0], graph.valid.shape[-1]
-    return StepOutput(features=feats, scores=scores, cand_world=cand_world, cand_mask=inputs.cand_mask,
-                      cand_node=cand_node, cur_node=graph.cur, og_logits=og,
-                      obj_world=to_world_frame(feats.obj_boxes[..., :2], pose),
-                      node=jnp.full((b,), -1, jnp.int32), stop=jnp.zeros((b,), bool), target_pos=pose[:, :2],
-                      path=jnp.full((b, n - 1), -1, jnp.int32), path_len=jnp.zeros((b,), jnp.int32))
+    out = StepOutput(features=feats, scores=scores, cand_world=cand_world, cand_mask=inputs.cand_mask,
+                     cand_node=cand_node, cur_node=graph.cur, og_logits=og,
+                     obj_world=to_world_frame(feats.obj_boxes[..., :2], pose),
+                     node=jnp.full((b,), -1, jnp.int32), stop=jnp.zeros((b,), bool), target_pos=pose[:, :2],
+                     path=jnp.full((b, n - 1), -1, jnp.int32), path_len=jnp.zeros((b,), jnp.int32))
+    return AgentState(graph=graph), out
 
 
 def act(agent_state: AgentState, out: StepOutput, node: jax.Array) -> tuple[AgentState, StepOutput]:
-    """Send the agent to `node` (B,) (0 = STOP): target position, hop list, and commit it to the graph.
+    """Step 3: send the agent to `node` (B,) (0 = STOP): target position, hop list, and commit it to the graph.
     The caller is responsible for `node` being allowed (out.scores.allowed) when it is not the planner's choice."""
     g = agent_state.graph
     node = jnp.asarray(node, jnp.int32)
@@ -221,13 +199,14 @@ def act(agent_state: AgentState, out: StepOutput, node: jax.Array) -> tuple[Agen
     return AgentState(graph=g), out
 
 
-def agent_step(params: Params, agent_state: AgentState, obs: Any, text: Instruction, cfg: ModelConfig, key=None, *,
-               sample: bool = False, train: bool = False) -> tuple[AgentState, StepOutput]:
-    """One planning step: observe, choose (argmax of s_final, or a softmax sample when `sample`), act.
+def agent_step(params: Params, agent_state: AgentState, obs: Observation, text: Instruction, cfg: ModelConfig,
+               key=None, *, sample: bool = False, train: bool = False) -> tuple[AgentState, StepOutput]:
+    """One planning step: perceive, plan, choose (argmax of s_final, or a softmax sample when `sample`), act.
 
-    params: `init`; agent_state: `init_agent_state` or the previous step's; obs: `AgentObs` (anything with
-    rgb, depth, pose); text: `encode_instruction`; key: needed when sample or (train and dropout > 0)."""
-    k_obs, k_act = (None, None) if key is None else tuple(jax.random.split(key))
-    state, out = observe(params, agent_state, obs, text, cfg, key=k_obs, train=train)
-    node = select_action(out.scores.s_final, k_act, sample)
-    return act(state, out, node)
+    params: `init`; agent_state: `init_agent_state` or the previous step's; obs: `Observation` with its pose;
+    text: `encode_instruction`; key: needed when sample or (train and dropout > 0)."""
+    _check_obs(obs, text, agent_state)
+    k_pp, k_pl, k_act = split_key(key, 3)
+    feats = perceive(params, obs, cfg, key=k_pp, train=train)
+    state, out = plan(params, agent_state, feats, obs.pose, text, cfg, key=k_pl, train=train)
+    return act(state, out, select_action(out.scores.s_final, k_act, sample))

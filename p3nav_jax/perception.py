@@ -20,7 +20,7 @@ Everything is batched with a leading B, jittable, and vmappable (a vmapped call 
 """
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -30,25 +30,11 @@ from .bev_encoder import bev_encoder, bev_encoder_init, split_key
 from .config import ModelConfig
 from .layers import Params, init_program
 from .lss import depth_loss, depth_targets, splat
+from .observation import Observation
 from .map_decoder import map_decoder, map_decoder_init, map_loss
 from .object_decoder import detection_loss, object_decoder, object_decoder_init
 from .scene_decoder import check_scene_sizes, scene_decoder, scene_decoder_init, scene_loss
 from .waypoint_decoder import decode_waypoints, heatmap_grid, heatmap_loss, waypoint_decoder, waypoint_decoder_init
-
-
-class Observation(NamedTuple):
-    """Model input for one step (anything with these attributes works, e.g. the environment's Obs).
-
-    rgb (B, K, H, W, 3) float in [0, 1]; depth (B, K, H, W) metres (<= 0: no return); view k at yaw 2*pi*k/K.
-    ext_waypoints (B, P, 2) agent-frame metres and ext_waypoint_mask (B, P) bool: external candidates, read when
-    cfg.external_waypoints. occupancy (B, Ho, Ho) bool, True = obstacle, agent-centred over the BEV square:
-    optional extra waypoint filter.
-    """
-    rgb: jax.Array
-    depth: jax.Array
-    ext_waypoints: Optional[jax.Array] = None
-    ext_waypoint_mask: Optional[jax.Array] = None
-    occupancy: Optional[jax.Array] = None
 
 
 class Features(NamedTuple):
@@ -100,7 +86,7 @@ def perception_init(key, cfg: ModelConfig) -> Params:
             "waypoint_decoder": waypoint_decoder_init(k[4], cfg), "scene_decoder": scene_decoder_init(k[5], cfg)}
 
 
-def _external_candidates(obs: Any, b: int, cfg: ModelConfig) -> tuple[jax.Array, jax.Array]:
+def _external_candidates(obs: Observation, b: int, cfg: ModelConfig) -> tuple[jax.Array, jax.Array]:
     pos, mask = getattr(obs, "ext_waypoints", None), getattr(obs, "ext_waypoint_mask", None)
     p = cfg.num_waypoints
     if pos is None or mask is None or pos.shape != (b, p, 2) or mask.shape != (b, p):
@@ -110,8 +96,8 @@ def _external_candidates(obs: Any, b: int, cfg: ModelConfig) -> tuple[jax.Array,
     return jax.lax.stop_gradient(pos.astype(jnp.float32)), mask.astype(bool)
 
 
-def perceive_and_predict(params: Params, obs: Any, cfg: ModelConfig, *, key=None, train: bool = False) -> Features:
-    """Run the trunk on one batch of observations (see `Observation`). `key` is needed when train and dropout > 0."""
+def perceive_and_predict(params: Params, obs: Observation, cfg: ModelConfig, *, key=None, train: bool = False) -> Features:
+    """Run the trunk on one batch of observations (`observation.Observation`; its pose is not read). `key` is needed when train and dropout > 0."""
     if train and cfg.dropout > 0 and key is None:
         raise ValueError("key must be a jax.random key when train=True and cfg.dropout > 0")
     rgb, depth = obs.rgb, obs.depth

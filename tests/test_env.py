@@ -1,5 +1,6 @@
 """MJX navigation environment: capsule-box contacts, standalone MJCF, random-walk penetration, vmapped
-scenes vs single, move_to, teleport/observe, STOP, the geodesic expert and replayed reference actions.
+scenes vs single, move_to, teleport/render, STOP, the expert's node label against NumPy, and replayed reference
+actions.
 
 Independent references: float64 numpy point/segment-to-primitive distances written here, MuJoCo's C
 collider and compiled model, the navgraph's own geodesic lookup and shortest paths.
@@ -17,9 +18,10 @@ import pytest
 
 from envs_mjx import expert, mjcf, navgraph as ng
 from envs_mjx.config import AgentConfig, EnvConfig, RenderConfig, SceneConfig
-from envs_mjx.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, NavEnv, stack_episodes
+from envs_mjx.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeArrays, NavEnv, stack_episodes
 from envs_mjx.scene_types import CLASS_ID, GEOM_BOX, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_SPHERE
 from envs_mjx.scenes import generate_house
+from p3nav_jax.graph_memory import floyd_warshall, graph_init
 from p3nav_jax.layers import cheap_jit
 from reference_geometry import quat_mat
 
@@ -129,7 +131,7 @@ def fns(env):
     # compile time than they save; not for the random walk's rollout (T physics steps: 33 s -> 50 s alone)
     return dict(reset_b=cheap_jit(jax.vmap(env.reset)), rollout_b=jax.jit(jax.vmap(rollout)),
                 reset=cheap_jit(env.reset), step=cheap_jit(env.step), move_to=cheap_jit(env.move_to),
-                teleport=cheap_jit(env.teleport), observe=cheap_jit(env.observe))
+                teleport=cheap_jit(env.teleport), render=cheap_jit(env.render))
 
 
 @pytest.fixture(scope="module")
@@ -347,45 +349,83 @@ def test_teleport_and_observe(env, houses, episodes, fns):
     s = fns["teleport"](s, jnp.asarray(g.viewpoints[vp]), jnp.float32(4.0))
     np.testing.assert_allclose(np.asarray(s.pose), [*g.viewpoints[vp], 4.0 - 2 * np.pi], atol=1e-5)
     assert int(s.path_len) == 2 and int(s.step_count) == 1
-    obs = fns["observe"](s)
+    obs = fns["render"](s)
     r = CFG.render
-    assert obs.rgb.shape == (r.num_views, r.height, r.width, 3) and obs.depth.shape == (r.num_views, r.height, r.width)
-    depth = np.asarray(obs.depth)
+    assert obs["rgb"].shape == (r.num_views, r.height, r.width, 3)
+    assert obs["depth"].shape == (r.num_views, r.height, r.width)
+    depth = np.asarray(obs["depth"])
     assert depth.min() > 0.1 and depth.max() <= r.max_depth          # the agent's own capsule is invisible
-    sem, inst = np.asarray(obs.semantic), np.asarray(obs.instance)
+    sem, inst = np.asarray(obs["semantic"]), np.asarray(obs["instance"])
     assert sem.min() >= 0 and np.isin(CLASS_ID["floor"], sem) and np.isin(CLASS_ID["wall"], sem)
     valid_obj = np.unique(scenes[1].geom_object[scenes[1].geom_mask])
     assert np.all(np.isin(inst, valid_obj))
-    np.testing.assert_allclose(np.asarray(obs.pose), np.asarray(s.pose))
 
 
 # --------------------------------------------------------------------------------------- expert
-def test_best_candidate(houses, episodes):
-    _, graphs = houses
-    g = graphs[2]
-    ep = _one(episodes, 2)
-    rng = np.random.default_rng(5)
-    fn = jax.jit(expert.best_candidate)
-    lookup = jax.jit(ng.geodesic_lookup)
-    vps = g.viewpoints[g.vp_mask]
-    for trial in range(6):
-        cand = vps[rng.choice(len(vps), 5, replace=False)] + rng.normal(0, 0.1, (5, 2))
-        mask = rng.uniform(size=5) < 0.7
-        mask[trial % 5] = trial < 5
-        cur = vps[rng.integers(len(vps))]
-        idx, stop = fn(jnp.asarray(cand, jnp.float32), jnp.asarray(mask), ep.field, ep.field_origin,
-                       ep.field_resolution, jnp.asarray(cur, jnp.float32), 3.0)
-        d = np.asarray(lookup(ep.field, ep.field_origin, ep.field_resolution, jnp.asarray(cand, jnp.float32)))
-        here = float(lookup(ep.field, ep.field_origin, ep.field_resolution, jnp.asarray(cur[None], jnp.float32))[0])
-        if mask.any():
-            assert int(idx) == int(np.argmin(np.where(mask, d, np.inf)))
-            assert bool(stop) == (here < 3.0)
+def _graph(n, pos, visited, valid, adj, cur):
+    g = graph_init(n, 4)
+    g = g._replace(pos=jnp.asarray(pos, jnp.float32), valid=jnp.asarray(valid), visited=jnp.asarray(visited),
+                   adj=jnp.asarray(adj), cur=jnp.int32(cur))
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    w = np.where(adj, d, np.inf)
+    w[np.eye(n, dtype=bool) & valid[:, None]] = 0.0
+    return g._replace(dist=floyd_warshall(jnp.asarray(w, jnp.float32)))
+
+
+def test_expert_label_against_numpy_reference():
+    """argmin over choosable ghosts of graph path length + geodesic to the goal, and the STOP rules, on random
+    graphs in an open room (geodesic = Euclidean distance on a 0.1 m grid field)."""
+
+    rng = np.random.default_rng(0)
+    res, side = 0.1, 101
+    xs = np.arange(side) * res
+    graphs, allowed, fields, poses, refs = [], [], [], [], []
+    n = 8
+    for case in range(12):
+        # positions on cell centres, where the field's bilinear lookup is exact
+        goal = np.round(rng.uniform(1, 9, 2) / res) * res
+        field = np.hypot(xs[None, :] - goal[0], xs[:, None] - goal[1]).astype(np.float32)   # [iy, ix]
+        pos = np.round(rng.uniform(0.5, 9.5, (n, 2)) / res) * res
+        pos[0] = 0
+        valid = np.ones(n, bool)
+        visited = np.zeros(n, bool)
+        visited[1:3] = True
+        cur = 1
+        if case % 4 == 0:            # agent right next to the goal
+            pos[cur] = goal + np.round(rng.uniform(-0.3, 0.3, 2) / res) * res
+        adj = np.zeros((n, n), bool)
+        for i in range(1, n):
+            for j in range(i + 1, n):
+                if rng.uniform() < 0.5 or j == i + 1:
+                    adj[i, j] = adj[j, i] = True
+        al = np.zeros(n, bool)
+        al[0] = True
+        al[3:] = rng.uniform(size=n - 3) < (0.0 if case % 6 == 5 else 0.7)
+        g = _graph(n, pos, visited, valid, adj, cur)
+        # reference (float64 numpy): Dijkstra-free all-pairs by repeated relaxation
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        w = np.where(adj, d, np.inf)
+        np.fill_diagonal(w, 0.0)
+        for k in range(n):
+            w = np.minimum(w, w[:, k, None] + w[None, k, :])
+        d_goal = np.linalg.norm(pos - goal, axis=-1)
+        here = float(np.linalg.norm(pos[cur] - goal))
+        ghost = al & ~visited & (np.arange(n) > 0)
+        cost = np.where(ghost, w[cur] + d_goal, np.inf)
+        if here <= 1.5 or not ghost.any() or (here <= 3.0 and d_goal[ghost].min() >= here):
+            want = 0
         else:
-            assert int(idx) == -1 and bool(stop)
-    # at the goal the expert stops
-    _, stop = fn(jnp.asarray(vps[:3], jnp.float32), jnp.ones(3, bool), ep.field, ep.field_origin,
-                 ep.field_resolution, ep.goal_xy, 3.0)
-    assert bool(stop)
+            want = int(np.argmin(cost))
+        graphs.append(g), allowed.append(al), fields.append(field), poses.append(pos[cur]), refs.append(want)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    G = stack(graphs)
+    B = len(graphs)
+    ep = EpisodeArrays(model={}, geom_class=None, geom_object=None, geom_bounds=None, start_pose=None, goal_xy=None,
+                       field=jnp.asarray(np.stack(fields)), field_origin=jnp.zeros((B, 2)),
+                       field_resolution=jnp.full((B,), res, jnp.float32))
+    got = expert.expert_node(G, jnp.asarray(np.stack(allowed)), ep, jnp.asarray(np.stack(poses), jnp.float32), 1.5, 3.0)
+    assert np.asarray(got).tolist() == refs
+    assert 0 in refs and any(r > 0 for r in refs)
 
 
 def test_reference_actions_replay(houses, episodes, fns):

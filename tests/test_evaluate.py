@@ -18,6 +18,8 @@ from envs_mjx.navgraph import geodesic_lookup
 from experiments import ablate as AB
 from experiments import build_dataset as bd
 from experiments import evaluate as EV
+from experiments import eval_data as D
+from experiments import eval_policies as EP
 from experiments import rollout as R
 from experiments import tables as TB
 from experiments import visualize as VZ
@@ -28,7 +30,7 @@ from p3nav_jax.checkpoint import save_checkpoint
 # tiny with one train house: the evaluation splits (one val_unseen house) are those of tiny, the build is faster
 CFG = apply_overrides(get_config("tiny"), ["data.train_houses=1"])
 SPLIT = "val_unseen"
-FAMS = R.FAMILIES
+FAMS = D.FAMILIES
 
 
 def random_params(cfg, seed=0):
@@ -68,7 +70,7 @@ def params():
 def runs(prep, params):
     """{(policy, family): (metrics, records)} for every policy and family: one compiled program."""
     out = {}
-    for pol in R.POLICIES:
+    for pol in EP.POLICIES:
         for fam in FAMS:
             out[(pol, fam)] = EV.evaluate_split(CFG, params, SPLIT, fam, policy=pol, record=True, prepared=prep)
     return out
@@ -156,7 +158,7 @@ def test_baselines_sane_and_follow_their_rules(runs, prep):
     for pol in ("random", "forward", "model"):
         for fam in FAMS:
             m, recs = runs[(pol, fam)]
-            limit = R.step_limit(CFG, fam)
+            limit = D.step_limit(CFG, fam)
             for r in recs:
                 x = r["metrics"]
                 assert 0 <= x["spl"] <= x["sr"] <= 1
@@ -281,7 +283,7 @@ def test_warm_up_compiles_the_program_evaluate_uses(runs, root, prep):
 
 def test_step_log_reports_planning_rounds_and_changes_nothing(prep, params, capsys, monkeypatch):
     """eval.log_steps prints, from inside the compiled rollout, a line per planning round in which some episode was
-    running (at most one every LOG_EVERY_S seconds: 0 here, so every round), with the episodes planned and running
+    running (at most one every StepLog.EVERY_S seconds: 0 here, so every round), with the episodes planned and running
     and the busiest episode's actions; the results are those of the plain program."""
     cfg = apply_overrides(CFG, ["eval.log_steps=true"])
     spec = R.rollout_spec(cfg, record=True)
@@ -291,7 +293,7 @@ def test_step_log_reports_planning_rounds_and_changes_nothing(prep, params, caps
     run = lambda c, sp: R.run_batches(c, params, eps, "expert", sp, prep.sizes, tokenize, prep.tables,
                                       limit=2, quorum=1.0)[0][1]
     plain = run(CFG, prep.spec)
-    monkeypatch.setattr(R, "LOG_EVERY_S", 0.0)
+    monkeypatch.setattr(R.StepLog, "EVERY_S", 0.0)
     capsys.readouterr()
     logged = run(cfg, spec)
     jax.effects_barrier()
@@ -416,7 +418,7 @@ def test_ablation_runner_orchestration(tmp_path):
         rng = np.random.default_rng(cfg.seed)
         n = 20
         sr = (rng.random(n) < (0.2 + 0.02 * cfg.model.bev_size)).astype(float)
-        out = {k: sr * 0.8 for k in R.TABLE_METRICS[family]}
+        out = {k: sr * 0.8 for k in D.TABLE_METRICS[family]}
         out["sr"], out["ne"] = sr, 5.0 - sr
         return out
 

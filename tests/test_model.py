@@ -10,6 +10,7 @@ import pytest
 from experiments.configs import get_config
 from p3nav_jax import graph_memory as gm, model, pretrain_heads, text as text_lib
 from p3nav_jax.layers import cheap_jit
+from p3nav_jax.observation import Observation
 from p3nav_jax.planner import planner_init
 from p3nav_jax.pretrain_heads import mlm_init, og_init
 from p3nav_jax.planner_gmc import to_agent_frame, to_world_frame
@@ -28,13 +29,13 @@ def agent():
     return params, step, enc
 
 
-def make_obs(key, b: int, pose=None) -> model.AgentObs:
+def make_obs(key, b: int, pose=None) -> Observation:
     k = jax.random.split(key, 3)
     if pose is None:
         pose = jnp.concatenate([jax.random.uniform(k[2], (b, 2), minval=-3, maxval=3),
                                 jax.random.uniform(k[2], (b, 1), minval=-3, maxval=3)], 1)
-    return model.AgentObs(rgb=jax.random.uniform(k[0], (b, K, HW, HW, 3)),
-                          depth=0.5 + 4.0 * jax.random.uniform(k[1], (b, K, HW, HW)), pose=pose)
+    return Observation(rgb=jax.random.uniform(k[0], (b, K, HW, HW, 3)),
+                       depth=0.5 + 4.0 * jax.random.uniform(k[1], (b, K, HW, HW)), pose=pose)
 
 
 def make_tokens(key, b: int):

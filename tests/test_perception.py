@@ -9,6 +9,7 @@ import pytest
 
 from experiments.configs import get_config
 from p3nav_jax import perception as P
+from p3nav_jax.observation import Observation
 from p3nav_jax.layers import cheap_jit
 from p3nav_jax.waypoint_decoder import heatmap_target
 
@@ -41,8 +42,8 @@ def make_batch(cfg, k=K, h=H, w=W, seed=0):
     wp = f32(rng.uniform(-3, 3, (B, PG, 2)))
     wm = jnp.array([[1, 1, 0], [1, 0, 0]], bool)
     ext = f32(rng.uniform(-3, 3, (B, cfg.num_waypoints, 2)))
-    obs = P.Observation(rgb=f32(rng.uniform(size=(B, k, h, w, 3))), depth=f32(rng.uniform(0.3, 5, (B, k, h, w))),
-                        ext_waypoints=ext, ext_waypoint_mask=jnp.asarray(rng.random((B, cfg.num_waypoints)) < 0.6))
+    obs = Observation(rgb=f32(rng.uniform(size=(B, k, h, w, 3))), depth=f32(rng.uniform(0.3, 5, (B, k, h, w))),
+                      ext_waypoints=ext, ext_waypoint_mask=jnp.asarray(rng.random((B, cfg.num_waypoints)) < 0.6))
     tg = P.Targets(obj_cls=jnp.asarray(rng.integers(0, cfg.num_object_classes, (B, NG))),
                    obj_box=f32(rng.uniform(0.2, 2, (B, NG, 7))),
                    obj_mask=jnp.array([[1, 1, 1, 0], [1, 1, 0, 0]], bool),

@@ -54,6 +54,12 @@ def make_text(key, cfg, b: int, length: int = 7):
     return model.Instruction(hidden=jnp.zeros((b, length, cfg.text_hidden)), mask=mask, feats=feats)
 
 
+def _plan(p, graph, feats, pose, text, cfg):
+    """model.plan on planner parameters p and a bare graph -> (graph, None, cand_node, cand_world, scores)."""
+    state, out = model.plan({"planner": p}, model.AgentState(graph=graph), feats, pose, text, cfg, with_og=False)
+    return state.graph, None, out.cand_node, out.cand_world, out.scores
+
+
 @pytest.fixture(scope="module")
 def setup():
     params = fill_params(jax.eval_shape(lambda k: planner_init(k, CFG), jax.random.key(0)), jax.random.key(9))
@@ -62,7 +68,7 @@ def setup():
         cfg = dataclasses.replace(CFG, modular=modular)
         # cheap code generation here and in the gradient-reach tests (qualitative checks of programs that run a
         # few times: XLA's optimisation would be compile time only); not in the float64 finite-difference test
-        fns[modular] = cheap_jit(lambda p, g, f, pose, t, cfg=cfg: model.plan(p, g, f, pose, t, cfg))
+        fns[modular] = cheap_jit(lambda p, g, f, pose, t, cfg=cfg: _plan(p, g, f, pose, t, cfg))
     text = make_text(jax.random.key(5), CFG, B)
     # history: one step at pose0, then move onto the first candidate's ghost
     pose0 = jnp.array([[0.5, -1.0, 0.4], [2.0, 1.0, -2.0]])
@@ -215,7 +221,7 @@ def _sap_loss_fn(setup, modular: bool):
 
     def loss(params, diff):
         f = feats._replace(**diff)
-        _, _, cand_node, _, sc = model.plan(params, setup["graph"], f, setup["pose"], setup["text"], cfg)
+        _, _, cand_node, _, sc = _plan(params, setup["graph"], f, setup["pose"], setup["text"], cfg)
         target = jnp.stack([cand_node[0, 1], jnp.int32(0)])          # a candidate ghost, and STOP
         return pretrain_heads.sap_loss(sc, cand_node, f.cand_mask, target, jnp.ones(B, bool), cfg)["sap"]
 
