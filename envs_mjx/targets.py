@@ -1,9 +1,9 @@
 """Supervision of P3Nav's intermediate modules: objects, map semantics, waypoints and future scene.
 
-Frames follow `p3nav_jax.lss` (this package does not import it): agent frame x forward, y left; the BEV is
+Frames follow `p3nav_jax.geometry` (this package does not import it): agent frame x forward, y left; the BEV is
 an S x S grid of cells c (S = ModelConfig.bev_size, c = bev_cell) centred on the agent and aligned with its
 heading, cell (i, j) centred at x = (S/2 - 0.5 - i) c, y = (S/2 - 0.5 - j) c (row 0 farthest forward,
-column 0 farthest left); a point is inside when -S c/2 < x, y <= S c/2 (lss `xy_to_cell`). The waypoint
+column 0 farthest left); a point is inside when -S c/2 < x, y <= S c/2 (`xy_to_cell`). The waypoint
 heatmap is the same square at (S U) x (S U) pixels of c / U.
 
 Host side, once per house (`build_pose_grid`):
@@ -48,7 +48,7 @@ __all__ = ["TargetSpec", "target_spec", "house_semantic_raster", "room_raster", 
            "batch_targets", "EMPTY", "HEATMAP_PEAK"]
 
 EMPTY = 255                # raster / crop value of a cell without any point
-HEATMAP_PEAK = 10.0        # BridgeGap scales the normalised waypoint target by 10 (as waypoint_decoder)
+HEATMAP_PEAK = 10.0        # BridgeGap scales the normalised waypoint target by 10 (as p3nav_jax.target_encoding)
 _PROJ_SEED = 0x5E3A       # seed of the fixed semantic_map projection
 _START_SKIP = 0.2          # metres around the agent ignored by straight-line tests (it may touch the inflated margin)
 _OBJECT_CLASS_INDEX = {c: i for i, c in enumerate(OBJECT_CLASSES)}

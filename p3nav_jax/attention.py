@@ -27,7 +27,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .layers import Params, dense, dense_init, dropout as _dropout, layer_norm, layer_norm_init
+from .layers import Params, dense, dense_init, dropout as _dropout, layer_norm, layer_norm_init, split_key
 
 # Large but finite: exp(NEG - max) underflows to exactly 0 in float32, and NEG - NEG = 0 stays finite
 # for rows whose keys are all masked (no inf - inf = NaN).
@@ -46,7 +46,7 @@ def _need_key(key, dropout: float, deterministic: bool, n: int):
         return (None,) * n
     if key is None:
         raise ValueError("key must be a jax.random key when dropout > 0 and deterministic=False")
-    return tuple(jax.random.split(key, n))
+    return split_key(key, n)
 
 
 # -------------------------------------------------------------------------------------- attention

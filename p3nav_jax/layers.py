@@ -115,6 +115,12 @@ def embedding(params: Params, ids: jax.Array) -> jax.Array:
 
 
 # -------------------------------------------------------------------------------------------- dropout
+def split_key(key, n: int) -> tuple:
+    """n keys from `key`, or n Nones when there is no key (a deterministic run: every `dropout` then takes None).
+    The one way p3nav_jax splits an optional key, so that a call with key=None needs no branch of its own."""
+    return (None,) * n if key is None else tuple(jax.random.split(key, n))
+
+
 def dropout(key, x: jax.Array, rate: float, deterministic: bool) -> jax.Array:
     """Inverted dropout; identity when deterministic or rate == 0 (then `key` may be None)."""
     if deterministic or rate == 0.0:

@@ -1,21 +1,13 @@
-"""Lift-Splat-Shoot (Philion & Fidler 2020): panoramic view features -> one BEV tensor; plus the frame
-conventions every BEV module of p3nav_jax shares.
+"""Lift-Splat-Shoot (Philion & Fidler 2020): panoramic view features -> one BEV tensor, on the agent frame and BEV
+grid of `geometry`.
 
-Frames
-------
-- Agent frame: x forward, y left, z up, metres, origin at the agent; angles counter-clockwise about z.
-- Views: view k of K looks along yaw theta_k = 2*pi*k/K (view 0 straight ahead), elevation 0. Pinhole
+Cameras
+-------
+- Views: view k of K looks along yaw theta_k = 2*pi*k/K (view 0 straight ahead, agent frame), elevation 0. Pinhole
   camera with horizontal FOV `cfg.hfov_deg` and square pixels: f = (W/2) / tan(hfov/2), principal point at
   the image centre (W/2, H/2). Pixel (row v, column u) has its centre at image coordinates (u + 0.5, v + 0.5);
   columns grow to the camera's right, rows downwards. Depth is z-depth along the optical axis
   (`cfg.depth_type == "z"`, Habitat's convention) or range along the pixel ray ("range"); <= 0 means no return.
-- BEV grid of S x S cells of size c (S odd): cell (i, j) (row i, column j, flattened i * S + j) is centred at
-  x = (S//2 - i) * c, y = (S//2 - j) * c. Row 0 is the farthest forward, column 0 the farthest left, the agent
-  sits in the centre cell (S//2, S//2): the top-down map drawn with forward up. A point belongs to the cell
-  whose half-open square [centre - c/2, centre + c/2) in continuous grid units contains it.
-  Normalised coordinates (deformable attention, `deform_attn`): (u, v) = ((j + 0.5) / S, (i + 0.5) / S), u
-  along columns (the attention's x), v along rows.
-- The waypoint heatmap uses the same convention on an (S*U) x (S*U) grid of cells c/U covering the same square.
 
 Lift and splat
 --------------
@@ -38,9 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ModelConfig
+from .geometry import xy_to_cell
 
 
-# ------------------------------------------------------------------------------------------- geometry
+# -------------------------------------------------------------------------------------------- cameras
 def focal_length(width: int, hfov_deg: float) -> float:
     """Pinhole focal length in pixels for an image `width` pixels wide with horizontal FOV `hfov_deg`."""
     if not 0.0 < hfov_deg < 180.0:
@@ -51,45 +44,6 @@ def focal_length(width: int, hfov_deg: float) -> float:
 def view_yaws(num_views: int) -> np.ndarray:
     """(K,) float64 yaw of each view: 2*pi*k/K, counter-clockwise from straight ahead."""
     return 2.0 * np.pi * np.arange(num_views) / num_views
-
-
-def xy_to_grid(xy, size: int, cell: float):
-    """Agent-frame metres (..., 2) as (x, y) -> continuous grid coordinates (..., 2) as (row, col).
-
-    Cell (i, j) spans [i, i + 1) x [j, j + 1); works for jax and numpy arrays alike.
-    """
-    x, y = xy[..., 0], xy[..., 1]
-    stack = jnp.stack if isinstance(xy, jax.Array) else np.stack
-    return stack([size / 2.0 - x / cell, size / 2.0 - y / cell], -1)
-
-
-def xy_to_cell(xy, size: int, cell: float):
-    """Agent-frame (..., 2) -> (flat index (...,) int32, inside (...,) bool); the index is clipped when outside."""
-    xp = jnp if isinstance(xy, jax.Array) else np
-    g = xp.floor(xy_to_grid(xy, size, cell))
-    inside = (g >= 0).all(-1) & (g < size).all(-1)
-    g = xp.clip(g, 0, size - 1).astype(xp.int32)
-    return g[..., 0] * size + g[..., 1], inside
-
-
-def xy_to_normalized(xy, size: int, cell: float):
-    """Agent-frame (..., 2) -> normalised (u, v) (..., 2) of the grid (u along columns)."""
-    g = xy_to_grid(xy, size, cell)
-    return g[..., ::-1] / size
-
-
-def normalized_to_xy(uv, size: int, cell: float):
-    """Normalised (u, v) (..., 2) -> agent-frame (x, y) metres (..., 2); inverse of `xy_to_normalized`."""
-    stack = jnp.stack if isinstance(uv, jax.Array) else np.stack
-    col, row = uv[..., 0] * size, uv[..., 1] * size
-    return stack([(size / 2.0 - row) * cell, (size / 2.0 - col) * cell], -1)
-
-
-def cell_centres_xy(size: int, cell: float) -> np.ndarray:
-    """(size * size, 2) float64 agent-frame centres of the grid cells, row-major."""
-    i, j = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
-    c = size / 2.0 - 0.5                       # continuous centre i + 0.5 maps to x = (size/2 - i - 0.5) * cell
-    return np.stack([(c - i) * cell, (c - j) * cell], -1).reshape(-1, 2).astype(np.float64)
 
 
 def depth_bin_edges(cfg: ModelConfig) -> np.ndarray:

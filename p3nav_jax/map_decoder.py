@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 
 from .attention import ffn, ffn_init
-from .bev_encoder import check_bev, grid_msda, grid_msda_init, grid_refs, residual_norm, split_key
+from .blocks import check_bev, grid_msda, grid_msda_init, grid_refs, residual_norm
 from .config import ModelConfig
-from .layers import Params, conv2d, conv2d_init, dense, dense_init, init_program, layer_norm_init, scan_layers
+from .layers import (Params, conv2d, conv2d_init, dense, dense_init, init_program, layer_norm_init, scan_layers,
+                     split_key)
 
 
 def down_size(cfg: ModelConfig) -> int:

@@ -34,11 +34,11 @@ from . import text as text_lib
 from .config import ModelConfig
 from .fusion import select_action
 from .graph_memory import STOP, GraphMemory, commit, graph_step, init_graphs, shortest_path
-from .layers import Params, init_program
+from .geometry import to_world_frame
+from .layers import Params, init_program, split_key
 from .perception import Features, perceive_and_predict, perception_init
 from .planner import (PlannerScores, embedding_dim, node_embeddings, planner_init, planner_inputs, planner_scores,
                       project_text)
-from .planner_gmc import to_world_frame
 from .pretrain_heads import mlm_init, og_init, og_logits
 
 
@@ -178,7 +178,7 @@ def plan(planner_params: Params, graph: GraphMemory, feats: Features, pose: jax.
 
 def step_keys(key):
     """(perception key, planner key, OG key) of one `observe` call (all None without a key)."""
-    return (None,) * 3 if key is None else tuple(jax.random.split(key, 3))
+    return split_key(key, 3)
 
 
 def observe(params: Params, agent_state: AgentState, obs: Any, text: Instruction, cfg: ModelConfig, *, key=None,
@@ -227,7 +227,7 @@ def agent_step(params: Params, agent_state: AgentState, obs: Any, text: Instruct
 
     params: `init`; agent_state: `init_agent_state` or the previous step's; obs: `AgentObs` (anything with
     rgb, depth, pose); text: `encode_instruction`; key: needed when sample or (train and dropout > 0)."""
-    k_obs, k_act = (None, None) if key is None else tuple(jax.random.split(key))
+    k_obs, k_act = split_key(key, 2)
     state, out = observe(params, agent_state, obs, text, cfg, key=k_obs, train=train)
     node = select_action(out.scores.s_final, k_act, sample)
     return act(state, out, node)

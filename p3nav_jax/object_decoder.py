@@ -8,11 +8,11 @@ reference point, FFN. No iterative box refinement and no per-layer auxiliary los
 variant): the heads read the last layer only.
 
 Box parameterisation, (..., 7): (cx, cy, w, l, sin yaw, cos yaw, h). (cx, cy) centre in the agent frame
-(metres, x forward, y left, see `lss`), l the extent along the object's heading (cos yaw, sin yaw), w across it
+(metres, x forward, y left, see `geometry`), l the extent along the object's heading (cos yaw, sin yaw), w across it
 (`detection_metrics` convention), h the height, yaw counter-clockwise in the agent frame. The head predicts the
 centre as sigmoid(inverse_sigmoid(reference) + delta) in normalised BEV coordinates (Deformable DETR), converted to
 metres; sizes as logs; sin and cos unnormalised (BEVFormer). The regression loss works on the encoded box
-(cx, cy, log w, log l, sin, cos, log h) (`encode_boxes`), as BEVFormer's `normalize_bbox`.
+(cx, cy, log w, log l, sin, cos, log h) (`target_encoding.encode_boxes`), as BEVFormer's `normalize_bbox`.
 
 Loss (REFERENCE.md "Detection loss"): per sample, Hungarian matching (`matching.masked_assignment`, padded GT
 never matched) with cost obj_cls_weight * focal cost + obj_box_weight * L1 cost of encoded boxes; then sigmoid
@@ -30,14 +30,12 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .bev_encoder import check_bev, query_decoder_layers, query_decoder_layers_init
+from .blocks import check_bev, query_decoder_layers, query_decoder_layers_init
 from .config import ModelConfig
+from .geometry import normalized_to_xy
 from .layers import Params, dense, dense_init, init_program, mlp, mlp_init
-from .lss import normalized_to_xy
 from .matching import masked_assignment
-
-_LOG_MIN, _LOG_MAX = -7.0, 5.0          # log-size clip: 1 mm .. 148 m
-
+from .target_encoding import LOG_SIZE_MAX, LOG_SIZE_MIN, encode_boxes
 
 def inverse_sigmoid(x: jax.Array, eps: float = 1e-5) -> jax.Array:
     x = jnp.clip(x, 0.0, 1.0)
@@ -61,15 +59,9 @@ def decode_boxes(raw: jax.Array, ref: jax.Array, cfg: ModelConfig) -> jax.Array:
     """Head output (..., 7) and reference (..., 2) normalised -> boxes (..., 7) (cx, cy, w, l, sin, cos, h)."""
     uv = jax.nn.sigmoid(inverse_sigmoid(ref) + raw[..., :2])
     xy = normalized_to_xy(uv, cfg.bev_size, cfg.bev_cell)
-    size = jnp.exp(jnp.clip(raw[..., 2:4], _LOG_MIN, _LOG_MAX))
-    h = jnp.exp(jnp.clip(raw[..., 6:7], _LOG_MIN, _LOG_MAX))
+    size = jnp.exp(jnp.clip(raw[..., 2:4], LOG_SIZE_MIN, LOG_SIZE_MAX))
+    h = jnp.exp(jnp.clip(raw[..., 6:7], LOG_SIZE_MIN, LOG_SIZE_MAX))
     return jnp.concatenate([xy, size, raw[..., 4:6], h], -1)
-
-
-def encode_boxes(boxes: jax.Array) -> jax.Array:
-    """(cx, cy, w, l, sin, cos, h) -> (cx, cy, log w, log l, sin, cos, log h), the space of the L1 loss."""
-    logs = jnp.log(jnp.maximum(boxes[..., jnp.array([2, 3, 6])], math.exp(_LOG_MIN)))
-    return jnp.concatenate([boxes[..., :2], logs[..., :2], boxes[..., 4:6], logs[..., 2:]], -1)
 
 
 def boxes_to_bev5(boxes: jax.Array) -> jax.Array:

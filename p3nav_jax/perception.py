@@ -6,7 +6,7 @@ intermediate losses (paper Sec. 3.1-3.2).
     [B, O, M] --waypoint decoder--> W, heatmap --NMS + depth filter--> candidates (or external ones)
     M + candidates --scene decoder--> S_hat, future latents
 
-Frames and cell indexing: see `lss` (agent frame x forward, y left; BEV row 0 farthest forward, column 0 farthest
+Frames and cell indexing: see `geometry` (agent frame x forward, y left; BEV row 0 farthest forward, column 0 farthest
 left, agent in the centre cell). Box parameterisation: see `object_decoder`.
 
 Switches (`ModelConfig.use_*_decoder`): a switched-off module keeps its parameters (same tree and shapes) but is
@@ -26,9 +26,9 @@ import jax
 import jax.numpy as jnp
 
 from .backbone import backbone, backbone_init
-from .bev_encoder import bev_encoder, bev_encoder_init, split_key
+from .bev_encoder import bev_encoder, bev_encoder_init
 from .config import ModelConfig
-from .layers import Params, init_program
+from .layers import Params, init_program, split_key
 from .lss import depth_loss, depth_targets, splat
 from .map_decoder import map_decoder, map_decoder_init, map_loss
 from .object_decoder import detection_loss, object_decoder, object_decoder_init

@@ -31,13 +31,12 @@ import jax.numpy as jnp
 from .config import ModelConfig
 from .fusion import fuse_global, fuse_local, fusion_init, fusion_weights, local_to_nodes, mask_scores
 from .graph_memory import GraphMemory, target_mask
-from .layers import Params, dense, dense_init, init_program, layer_norm, layer_norm_init, mlp, mlp_init
-from .lss import xy_to_cell
-from .object_decoder import encode_boxes
+from .geometry import xy_to_cell
+from .layers import Params, dense, dense_init, init_program, layer_norm, layer_norm_init, mlp, mlp_init, split_key
 from .planner_gmc import gmc, gmc_init
 from .planner_isg import isg, isg_init
 from .planner_pfe import centre_cell, local_range, pfe, pfe_init
-from .waypoint_decoder import HEATMAP_PEAK
+from .target_encoding import HEATMAP_PEAK, encode_boxes
 
 
 class PlannerInputs(NamedTuple):
@@ -148,7 +147,7 @@ def planner_scores(params: Params, inputs: PlannerInputs, graph: GraphMemory, ca
     inputs: `planner_inputs(...)`; graph: batched graph AFTER this step's update (`graph_memory.graph_step`);
     cand_node (B, P) the node of each candidate; pose (B, 3) world (x, y, yaw); text (B, L, C) = T', mask (B, L).
     """
-    ks = (None,) * 3 if key is None else tuple(jax.random.split(key, 3))
+    ks = split_key(key, 3)
     cells, s_isg = isg(params["isg"], inputs.bev, inputs.obj, inputs.map, inputs.wp, text, text_mask,
                        inputs.cand_pos, cfg, key=ks[0], train=train)
     s_pfe = pfe(params["pfe"], inputs.map, inputs.scene, text, text_mask, inputs.cand_pos, inputs.cand_mask, cfg,

@@ -19,11 +19,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .bev_encoder import split_key
 from .config import ModelConfig
+from .geometry import to_agent_frame
 from .graph_memory import STOP, GraphMemory
 from .layers import (Params, dense, dense_init, embedding, embedding_init, init_program, layer_norm, layer_norm_init,
-                     mlp, mlp_init, scan_layers)
+                     mlp, mlp_init, scan_layers, split_key)
 from .planner_pfe import graph_layer, graph_layer_init
 
 NODE_STOP, NODE_VISITED, NODE_GHOST = 0, 1, 2
@@ -39,22 +39,6 @@ def gmc_init(key, cfg: ModelConfig, emb_dim: int) -> Params:
             "pos_mlp": mlp_init(kp, (4, c, c)), "ln_in": layer_norm_init(c), "dist_bias": dense_init(kd, 1, 1),
             "layers": {f"l{i}": graph_layer_init(layer_keys[i], cfg) for i in range(cfg.gmc_layers)},
             "head": mlp_init(kh, (c, c, 1))}
-
-
-def to_agent_frame(xy: jax.Array, pose: jax.Array) -> jax.Array:
-    """World (B, ..., 2) -> agent frame (x forward, y left) of poses (B, 3) = (x, y, yaw)."""
-    shape = (pose.shape[0],) + (1,) * (xy.ndim - 2)
-    c, s = jnp.cos(pose[:, 2]).reshape(shape), jnp.sin(pose[:, 2]).reshape(shape)
-    d = xy - pose[:, :2].reshape(shape + (2,))
-    return jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-
-
-def to_world_frame(xy: jax.Array, pose: jax.Array) -> jax.Array:
-    """Agent frame (B, ..., 2) of poses (B, 3) -> world (B, ..., 2)."""
-    shape = (pose.shape[0],) + (1,) * (xy.ndim - 2)
-    c, s = jnp.cos(pose[:, 2]).reshape(shape), jnp.sin(pose[:, 2]).reshape(shape)
-    w = jnp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
-    return w + pose[:, :2].reshape(shape + (2,))
 
 
 def node_inputs(params: Params, graph: GraphMemory, pose: jax.Array, cfg: ModelConfig) -> jax.Array:

@@ -9,7 +9,7 @@ from the cell centre); [query, ctx_O, ctx_M, ctx_W] concatenated and fused by on
 (padding masked) + FFN, and an MLP to one logit per cell.
 
 Reading the scores (as BEVBert, REFERENCE.md): the STOP logit is the centre cell (the agent's cell), each
-candidate's logit is the cell containing it (`lss` cell convention; candidates outside the grid are clipped to
+candidate's logit is the cell containing it (`geometry` cell convention; candidates outside the grid are clipped to
 the border cell). Output order [STOP, candidate 0, ..., candidate P-1].
 """
 from __future__ import annotations
@@ -18,10 +18,11 @@ import jax
 import jax.numpy as jnp
 
 from .attention import ffn, ffn_init, mha, mha_init
-from .bev_encoder import grid_msda, grid_msda_init, grid_refs, residual_norm, split_key
+from .blocks import grid_msda, grid_msda_init, grid_refs, residual_norm
 from .config import ModelConfig
-from .layers import Params, dense, dense_init, init_program, layer_norm, layer_norm_init, mlp, mlp_init, scan_layers
-from .lss import xy_to_cell
+from .geometry import xy_to_cell
+from .layers import (Params, dense, dense_init, init_program, layer_norm, layer_norm_init, mlp, mlp_init, scan_layers,
+                     split_key)
 
 
 @init_program

@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from .attention import ffn, ffn_init, mha, mha_init
-from .bev_encoder import residual_norm, split_key
+from .blocks import residual_norm
 from .config import ModelConfig
-from .layers import Params, dense, dense_init, init_program, layer_norm_init, mlp, mlp_init, scan_layers
+from .layers import Params, dense, dense_init, init_program, layer_norm_init, mlp, mlp_init, scan_layers, split_key
 
 
 def local_range(cfg: ModelConfig) -> float:

@@ -22,9 +22,8 @@ import jax.numpy as jnp
 
 from . import text as text_lib
 from .attention import decoder_layer, decoder_layer_init
-from .bev_encoder import split_key
 from .config import ModelConfig
-from .layers import Params, init_program, mlp, mlp_init
+from .layers import Params, init_program, mlp, mlp_init, split_key
 from .planner_pfe import graph_layer, graph_layer_init
 
 

@@ -18,10 +18,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .bev_encoder import check_bev, query_decoder_layers, query_decoder_layers_init
+from .blocks import check_bev, query_decoder_layers, query_decoder_layers_init
 from .config import ModelConfig
+from .geometry import xy_to_normalized
 from .layers import Params, dense, dense_init, init_program, mlp, mlp_init
-from .lss import xy_to_normalized
 from .matching import masked_assignment
 
 

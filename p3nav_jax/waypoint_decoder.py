@@ -6,7 +6,7 @@ N_o object features) and M (deformable, from the cell centre); [query, ctx_B, ct
 fused by one Linear (4C -> C) into the refined query (then LN); FFN. L_w layers -> W (B, S*S, C).
 
 Heatmap: log2(U) stride-2 transposed convolutions (kernel 4, ReLU, channel width halved each time, at least 8)
-upsample W to (S*U) x (S*U), and a per-pixel MLP gives the heatmap in the BEV frame (same cell convention as `lss`,
+upsample W to (S*U) x (S*U), and a per-pixel MLP gives the heatmap in the BEV frame (same cell convention as `geometry`,
 cells of bev_cell / U). Training (BridgeGap, REFERENCE.md): MSE of the raw heatmap against a target that is
 a sum of Gaussians at the GT waypoints (sigma `waypoint_sigma` metres), normalised by its max, times 10,
 optionally times an open-space mask (`heatmap_target`).
@@ -25,13 +25,13 @@ import jax
 import jax.numpy as jnp
 
 from .attention import ffn, ffn_init, mha, mha_init
-from .bev_encoder import check_bev, grid_msda, grid_msda_init, grid_refs, residual_norm, split_key
+from .blocks import check_bev, grid_msda, grid_msda_init, grid_refs, residual_norm
 from .config import ModelConfig
+from .geometry import cell_centres_xy, xy_to_cell
 from .layers import (Params, conv_transpose2d, conv_transpose2d_init, dense, dense_init, init_program, layer_norm,
-                     layer_norm_init, mlp, mlp_init, scan_layers)
-from .lss import cell_centres_xy, focal_length, view_yaws, xy_to_cell
-
-HEATMAP_PEAK = 10.0       # BridgeGap scales the normalised target by 10
+                     layer_norm_init, mlp, mlp_init, scan_layers, split_key)
+from .lss import focal_length, view_yaws
+from .target_encoding import HEATMAP_PEAK
 
 
 # --------------------------------------------------------------------------------------------- sizes
@@ -207,7 +207,7 @@ def depth_filter(pos: jax.Array, depth: jax.Array, cfg: ModelConfig) -> jax.Arra
 
 def occupancy_filter(pos: jax.Array, occupancy: jax.Array, cfg: ModelConfig) -> jax.Array:
     """keep (B, P): False where a waypoint's cell of `occupancy` (B, Ho, Ho) bool (True = obstacle, an agent-centred
-    grid over the same square as the BEV, `lss` cell convention) is occupied. Outside the grid counts as free."""
+    grid over the same square as the BEV, `geometry` cell convention) is occupied. Outside the grid counts as free."""
     if occupancy.ndim != 3 or occupancy.shape[1] != occupancy.shape[2] or occupancy.shape[0] != pos.shape[0]:
         raise ValueError(f"occupancy must be (B, Ho, Ho) with B={pos.shape[0]}, got {occupancy.shape}")
     ho = occupancy.shape[1]

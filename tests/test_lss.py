@@ -43,21 +43,6 @@ def one_lit(view, v, u, depth_bin, n_bins=CFG.depth_bins):
     return jnp.asarray(logits), jnp.asarray(ctx)
 
 
-def test_cell_convention_by_hand():
-    # forward 1.3 m and slightly right: row 7 - 3 = 4 ([1.25, 1.75) m ahead), centre column
-    idx, inside = lss.xy_to_cell(np.array([1.3, -0.1]), 15, 0.5)
-    assert inside and divmod(int(idx), 15) == (4, 7)
-    idx, inside = lss.xy_to_cell(np.array([-0.3, 2.0]), 15, 0.5)   # behind-left
-    assert inside and divmod(int(idx), 15) == (8, 3)
-    _, inside = lss.xy_to_cell(np.array([3.8, 0.0]), 15, 0.5)
-    assert not inside
-    c = lss.cell_centres_xy(15, 0.5)
-    assert np.allclose(c[0], [3.5, 3.5]) and np.allclose(c[7 * 15 + 7], [0, 0])
-    uv = lss.xy_to_normalized(c, 15, 0.5)
-    assert np.allclose(uv[16], [1.5 / 15, 1.5 / 15])
-    assert np.allclose(lss.normalized_to_xy(uv, 15, 0.5), c)
-
-
 @pytest.mark.parametrize("view,v,u,b", [(0, 1, 2, 3), (1, 0, 0, 6), (2, 3, 3, 1), (3, 2, 1, 9), (0, 0, 3, 15)])
 def test_single_lit_pixel_lands_in_expected_cell(splat_fn, view, v, u, b):
     depth = lss.depth_bin_centres(CFG)[b]

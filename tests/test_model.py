@@ -1,5 +1,5 @@
 """The whole agent step (tiny preset): parameter tree, batch-1 vs batch-4 equality under jit over two steps,
-frame conversions against NumPy, action invariants, and the MLM / OG heads."""
+action invariants, and the MLM / OG heads."""
 from __future__ import annotations
 
 import jax
@@ -12,7 +12,6 @@ from p3nav_jax import graph_memory as gm, model, pretrain_heads, text as text_li
 from p3nav_jax.layers import cheap_jit
 from p3nav_jax.planner import planner_init
 from p3nav_jax.pretrain_heads import mlm_init, og_init
-from p3nav_jax.planner_gmc import to_agent_frame, to_world_frame
 from param_fill import fill_params
 
 CFG = get_config("tiny").model
@@ -148,20 +147,6 @@ def test_forced_action_goes_back_along_the_graph(rollout4):
         assert int(st2.graph.target[i]) == old[0] and int(n) >= 1
         return
     pytest.skip("no earlier ghost left to go back to")
-
-
-def test_frames_roundtrip():
-    rng = np.random.default_rng(0)
-    pose = jnp.asarray(rng.uniform(-3, 3, (3, 3)), jnp.float32)
-    xy = jnp.asarray(rng.uniform(-5, 5, (3, 7, 2)), jnp.float32)
-    a = np.asarray(to_agent_frame(xy, pose), np.float64)
-    p = np.asarray(pose, np.float64)
-    d = np.asarray(xy, np.float64) - p[:, None, :2]
-    fwd = np.stack([np.cos(p[:, 2]), np.sin(p[:, 2])], -1)[:, None]
-    left = np.stack([-np.sin(p[:, 2]), np.cos(p[:, 2])], -1)[:, None]
-    np.testing.assert_allclose(a, np.stack([(d * fwd).sum(-1), (d * left).sum(-1)], -1), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(to_world_frame(jnp.asarray(a, jnp.float32), pose)), np.asarray(xy),
-                               atol=1e-5)
 
 
 def test_mlm_and_og_heads(agent):

@@ -9,6 +9,7 @@ from scipy.optimize import linear_sum_assignment as scipy_lsa
 
 from experiments.configs import get_config
 from p3nav_jax import object_decoder as od
+from p3nav_jax.target_encoding import encode_boxes
 
 CFG = dataclasses.replace(get_config("tiny").model, num_object_classes=5)
 B, N, C = 2, 6, 5
@@ -164,4 +165,4 @@ def test_box_decoding_conventions():
     np.testing.assert_allclose(boxes[1], [0.0, 3.5, 2.0, 3.0, 1.0, 0.0, 0.5], atol=1e-5)
     np.testing.assert_allclose(np.asarray(od.boxes_to_bev5(jnp.asarray(boxes)))[1], [0, 3.5, 2, 3, np.pi / 2],
                                atol=1e-5)
-    np.testing.assert_allclose(np.asarray(od.encode_boxes(jnp.asarray(boxes))), ref_encode(boxes), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(encode_boxes(jnp.asarray(boxes))), ref_encode(boxes), atol=1e-5)
