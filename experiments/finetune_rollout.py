@@ -30,7 +30,7 @@ from envs_mjx.env import EpisodeArrays, NavEnv
 from envs_mjx.expert import expert_node
 from p3nav_jax import model as model_lib
 from p3nav_jax import text as text_lib
-from p3nav_jax.bev_encoder import split_key
+from p3nav_jax.layers import split_key
 from p3nav_jax.model import Instruction
 from p3nav_jax.planner import project_text
 

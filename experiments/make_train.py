@@ -52,8 +52,8 @@ from envs_mjx.expert import expert_node
 from envs_mjx.targets import batch_targets, target_spec
 from p3nav_jax import model as model_lib
 from p3nav_jax import text as text_lib
-from p3nav_jax.bev_encoder import split_key
 from p3nav_jax.config import OptimConfig
+from p3nav_jax.layers import split_key
 from p3nav_jax.optim import adamw_init, adamw_update, trainable_mask
 from p3nav_jax.perception import Targets, intermediate_losses
 from p3nav_jax.pretrain_heads import mlm_loss, og_loss, sap_loss

@@ -20,7 +20,7 @@ pretraining rematerialises `perceive` + `plan` per step, teacher forcing picks t
     reachable unvisited ghosts.
 
 Frames: obs.pose = (x, y, yaw) in the world frame (yaw counter-clockwise); the agent frame has x forward, y left
-(`lss`). Everything is batched with a leading B, pure, jittable and vmappable.
+(`geometry`). Everything is batched with a leading B, pure, jittable and vmappable.
 """
 from __future__ import annotations
 
@@ -35,13 +35,12 @@ from . import text as text_lib
 from .config import ModelConfig
 from .fusion import select_action
 from .graph_memory import STOP, GraphMemory, commit, graph_step, init_graphs, shortest_path
-from .bev_encoder import split_key
-from .layers import Params, init_program
+from .geometry import to_world_frame
+from .layers import Params, init_program, split_key
 from .observation import Observation
 from .perception import Features, perceive_and_predict, perception_init
 from .planner import (PlannerScores, embedding_dim, node_embeddings, planner_init, planner_inputs, planner_scores,
                       project_text)
-from .planner_gmc import to_world_frame
 from .pretrain_heads import mlm_init, og_init, og_logits
 
 
