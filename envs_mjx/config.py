@@ -36,7 +36,7 @@ class SceneConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """VLN-CE agent (REFERENCE.md): R2R-CE radius 0.1 m, camera at 1.25 m; RxR-CE radius 0.18, turn 30 deg."""
+    """VLN-CE agent (docs/reference.md): R2R-CE radius 0.1 m, camera at 1.25 m; RxR-CE radius 0.18, turn 30 deg."""
     radius: float = 0.1
     height: float = 1.5
     camera_height: float = 1.25

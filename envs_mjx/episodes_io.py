@@ -1,7 +1,7 @@
 """Readers and writers for the VLN-CE episode format (R2R_VLNCE_v1-3 style gzipped JSON).
 
 `{split}.json.gz`: {"episodes": [...], "instruction_vocab": {...}} and `{split}_gt.json.gz`:
-{episode_id: {"locations", "forward_steps", "actions"}}, field for field as ../shared/REFERENCE.md lists.
+{episode_id: {"locations", "forward_steps", "actions"}}, field for field as docs/reference.md lists.
 The reader validates every episode and names the episode and field of the first problem it finds, so a
 malformed file fails at load time, not in the middle of training.
 
@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 PAD_INDEX, UNK_INDEX = 0, 1
-VLNCE_TOKEN_LEN = 200   # instruction_tokens are padded to 200 (REFERENCE.md); the BERT-id variant to 80
+VLNCE_TOKEN_LEN = 200   # instruction_tokens are padded to 200 (docs/reference.md); the BERT-id variant to 80
 ACTION_STOP, ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT = 0, 1, 2, 3
 
 

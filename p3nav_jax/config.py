@@ -105,7 +105,7 @@ class OptimConfig:
     """AdamW with warm-up + decay and global-norm clipping."""
     lr: float = 1e-4
     b1: float = 0.9
-    b2: float = 0.98                    # BEVBert pretraining betas (REFERENCE.md)
+    b2: float = 0.98                    # BEVBert pretraining betas (docs/reference.md)
     eps: float = 1e-8
     weight_decay: float = 0.01
     clip_norm: float = 5.0

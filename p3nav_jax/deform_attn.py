@@ -7,7 +7,7 @@ calling `grid_sample` level by level. Out-of-map neighbours get zero weight, whi
 padding.
 
 `msda_init` / `msda` wrap it in the reference `MSDeformAttn` module (value, offset, attention-weight and
-output projections with the reference initialisation, REFERENCE.md "Deformable attention").
+output projections with the reference initialisation, docs/reference.md "Deformable attention").
 
 Coordinates: normalised (x, y) in [0, 1] over a level's map, x along the width; pixel (i, j) (row i,
 column j) has its centre at ((j + 0.5) / W, (i + 0.5) / H).

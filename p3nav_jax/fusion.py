@@ -4,7 +4,7 @@
     s_final = beta * s_local + (1 - beta) * s_gmc,      beta  = sigmoid(v)       over the graph nodes
 
 w and v are learnable scalars (init 0: both gates start at 0.5); the fixed-form gate is P3Nav's, the mapping of
-local scores onto the global graph is BEVBert / DUET's (REFERENCE.md):
+local scores onto the global graph is BEVBert / DUET's (docs/reference.md):
 - STOP (node 0) takes s_local[STOP];
 - a ghost that is the node of a current candidate takes that candidate's s_local (the max if several valid
   candidates merged into the same ghost: order-independent, so permuting candidates permutes nothing else);

@@ -1,6 +1,6 @@
 """Fixed-size global graph memory G_g of visited and ghost nodes, carried across planning steps (jittable).
 
-The graph follows BEVBert / ETPNav (REFERENCE.md, "Global topological graph"): nodes are the viewpoints the agent
+The graph follows BEVBert / ETPNav (docs/reference.md, "Global topological graph"): nodes are the viewpoints the agent
 has stood on (visited) and frontier nodes built from predicted candidate waypoints (ghosts). Everything lives in
 the world frame (x, y metres); node 0 is the STOP token, which has no position and no edges.
 

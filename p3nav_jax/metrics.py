@@ -8,7 +8,7 @@ below are exactly that, vmapped over a leading axis of every positional argument
 Masks over points are prefixes: the valid points come first, padding after; padding contents are
 never read into a result (they are replaced by zeros before any arithmetic, so NaN padding is safe).
 
-Definitions follow /work/shared/REFERENCE.md ("Metrics", "Waypoint prediction").
+Definitions follow docs/reference.md ("Metrics", "Waypoint prediction").
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ __all__ = [
 def within_success(dist: jax.Array, radius: float = SUCCESS_DISTANCE) -> jax.Array:
     """Boolean `dist <= radius`, elementwise.
 
-    REFERENCE.md ("Success distance"): ETPNav uses `<= 3`, habitat and DUET `< 3`. We take ETPNav's
+    docs/reference.md ("Success distance"): ETPNav uses `<= 3`, habitat and DUET `< 3`. We take ETPNav's
     inclusive `<=` because P3Nav's continuous-environment pipeline builds on ETPNav / BEVBert-CE; the
     two differ only on a measure-zero set (exactly 3.0 m). SR, OSR, SDTW all go through here.
     """
@@ -81,7 +81,7 @@ def dtw(pred: jax.Array, pred_mask: jax.Array, ref: jax.Array, ref_mask: jax.Arr
     pred (Lp, D) with pred_mask (Lp,), ref (Lr, D) with ref_mask (Lr,); masks are prefixes.
     Returns the scalar raw DTW cost D[n-1, m-1] of the classic O(nm) recurrence
     D[i, j] = c(i, j) + min(D[i-1, j], D[i, j-1], D[i-1, j-1]), D[0, 0] = c(0, 0)
-    (DUET's exact DTW; REFERENCE.md prefers it over VLN-CE's approximate fastdtw).
+    (DUET's exact DTW; docs/reference.md prefers it over VLN-CE's approximate fastdtw).
     An empty path on either side gives +inf (so nDTW = 0).
 
     Computed by a `lax.scan` over the Lp + Lr - 1 anti-diagonals i + j = k: every cell of a diagonal
@@ -125,7 +125,7 @@ def dtw(pred: jax.Array, pred_mask: jax.Array, ref: jax.Array, ref_mask: jax.Arr
 
 def ndtw(pred, pred_mask, ref, ref_mask, threshold: float = SUCCESS_DISTANCE) -> jax.Array:
     """Normalised DTW = exp(-DTW / (|R| * threshold)), |R| = number of valid reference points
-    (REFERENCE.md, as in VLN-CE / RxR). Scalar in (0, 1]; 0 when either path is empty."""
+    (docs/reference.md, as in VLN-CE / RxR). Scalar in (0, 1]; 0 when either path is empty."""
     d = dtw(pred, pred_mask, ref, ref_mask)
     n_ref = jnp.sum(jnp.asarray(ref_mask).astype(bool)).astype(d.dtype)
     denom = jnp.maximum(n_ref, 1.0) * threshold
@@ -165,7 +165,7 @@ def path_length(traj: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def spl(success, shortest_path_length, path_len, min_denominator: float = 0.0) -> jax.Array:
-    """Success weighted by path length S * l / max(p, l, min_denominator) (REFERENCE.md).
+    """Success weighted by path length S * l / max(p, l, min_denominator) (docs/reference.md).
 
     When the denominator is 0 (l = p = 0: the episode starts at the goal and the agent never moves)
     the ratio is taken as 1, i.e. SPL = S, instead of 0 / 0.
@@ -217,7 +217,7 @@ def navigation_metrics(traj, traj_mask, final_geodesic_to_goal, geodesic_per_ste
 
 
 def reverie_metrics(success, pred_object_id, target_object_id, path_len, shortest_len) -> dict[str, jax.Array]:
-    """REVERIE episode metrics (REFERENCE.md, DUET's evaluation).
+    """REVERIE episode metrics (docs/reference.md, DUET's evaluation).
 
     success: bool, the final viewpoint sees the target object (decided by the caller);
     pred_object_id / target_object_id: int ids, a negative predicted id means "no object chosen"
@@ -239,7 +239,7 @@ def reverie_metrics(success, pred_object_id, target_object_id, path_len, shortes
 
 
 def waypoint_metrics(pred, pred_mask, gt, gt_mask, pred_open) -> dict[str, jax.Array]:
-    """BridgeGap waypoint metrics for one sample (REFERENCE.md "Waypoint prediction").
+    """BridgeGap waypoint metrics for one sample (docs/reference.md "Waypoint prediction").
 
     pred (P, 2) predicted waypoints with pred_mask (P,); gt (G, 2) ground-truth waypoints with
     gt_mask (G,); pred_open (P,) bool: whether each predicted waypoint lies in open space. The

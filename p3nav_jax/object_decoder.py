@@ -14,7 +14,7 @@ centre as sigmoid(inverse_sigmoid(reference) + delta) in normalised BEV coordina
 metres; sizes as logs; sin and cos unnormalised (BEVFormer). The regression loss works on the encoded box
 (cx, cy, log w, log l, sin, cos, log h) (`encode_boxes`), as BEVFormer's `normalize_bbox`.
 
-Loss (REFERENCE.md "Detection loss"): per sample, Hungarian matching (`matching.masked_assignment`, padded GT
+Loss (docs/reference.md "Detection loss"): per sample, Hungarian matching (`matching.masked_assignment`, padded GT
 never matched) with cost obj_cls_weight * focal cost + obj_box_weight * L1 cost of encoded boxes; then sigmoid
 focal loss (gamma, alpha; weight obj_cls_weight) over all queries and classes with the matched classes as
 positives, and L1 (weight obj_box_weight) over matched pairs; both normalised by the number of valid GT boxes in

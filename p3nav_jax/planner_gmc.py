@@ -1,6 +1,6 @@
 """Global memory correction (GMC, paper Sec. 3.3): s_gmc = MLP(GraphCrossAttn(G_g, T)) over the global graph.
 
-Following BSG / BEVBert / DUET's global map encoder (REFERENCE.md "BEVBert / ETPNav planning"):
+Following BSG / BEVBert / DUET's global map encoder (docs/reference.md "BEVBert / ETPNav planning"):
 - node input (DUET's gmap embeddings): Linear(node embedding) + a type embedding (STOP / visited / ghost)
   + a step embedding (the node's step id: the step it was last visited at, 0 for ghosts and STOP; clipped to
   `planner_max_steps`) + MLP(position feature relative to the agent), then LayerNorm. The STOP node's content is a

@@ -8,7 +8,7 @@ from the cell centre); [query, ctx_O, ctx_M, ctx_W] concatenated and fused by on
 `isg_layers` such layers. Then `isg_text_layers` layers of cross-attention to the projected instruction T
 (padding masked) + FFN, and an MLP to one logit per cell.
 
-Reading the scores (as BEVBert, REFERENCE.md): the STOP logit is the centre cell (the agent's cell), each
+Reading the scores (as BEVBert, docs/reference.md): the STOP logit is the centre cell (the agent's cell), each
 candidate's logit is the cell containing it (`lss` cell convention; candidates outside the grid are clipped to
 the border cell). Output order [STOP, candidate 0, ..., candidate P-1].
 """

@@ -5,7 +5,7 @@ M of the centre cell (the current scene semantics); node k + 1 is candidate wayp
 future scene feature S_hat_k. Every node adds MLP(position feature) of its agent-frame position p = (x, y):
 [x / R, y / R, |p| / R, x / |p|, y / |p|] (the unit vector is 0 at the origin), R = half the BEV side in metres.
 
-Graph transformer layer (post-norm), the GMC layer's order (DUET / BEVBert graph layer, REFERENCE.md): cross-
+Graph transformer layer (post-norm), the GMC layer's order (DUET / BEVBert graph layer, docs/reference.md): cross-
 attention to the projected instruction T, then self-attention over the nodes with the additive bias
 Linear(d_ij / R) (one scalar per pair shared by the heads, as DUET's sprel_linear), invalid candidates masked as
 keys, then FFN. `pfe_layers` layers, then an MLP to one logit per node: (B, P + 1) [STOP, candidates].

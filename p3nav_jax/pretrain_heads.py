@@ -1,4 +1,4 @@
-"""Pretraining heads and losses (paper Sec. 4.1; HAMT / BEVBert / BSG auxiliary tasks, REFERENCE.md):
+"""Pretraining heads and losses (paper Sec. 4.1; HAMT / BEVBert / BSG auxiliary tasks, docs/reference.md):
 
 - MLM: BERT masking of the instruction (`text.mask_tokens`), the text encoder, one post-norm decoder layer whose
   cross-attention reads the step's BEV B (so the masked words can be recovered from what is seen, as the

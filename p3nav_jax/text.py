@@ -1,6 +1,6 @@
 """Instruction text encoder: BERT in pure JAX, loading sentence-transformers' all-MiniLM-L6-v2.
 
-**contract** (DESIGN.md):
+**contract** (docs/design.md):
 - `load_pretrained(name="all-MiniLM-L6-v2") -> (params, tokenizer)`
 - `tokenize(tokenizer, sentences, max_len=None) -> (ids, mask)`, both (N, L) int32 with [CLS] ... [SEP]
 - `encode(params, ids, mask) -> hidden (N, L, D)`

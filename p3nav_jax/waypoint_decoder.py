@@ -7,7 +7,7 @@ fused by one Linear (4C -> C) into the refined query (then LN); FFN. L_w layers 
 
 Heatmap: log2(U) stride-2 transposed convolutions (kernel 4, ReLU, channel width halved each time, at least 8)
 upsample W to (S*U) x (S*U), and a per-pixel MLP gives the heatmap in the BEV frame (same cell convention as `lss`,
-cells of bev_cell / U). Training (BridgeGap, REFERENCE.md): MSE of the raw heatmap against a target that is
+cells of bev_cell / U). Training (BridgeGap, docs/reference.md): MSE of the raw heatmap against a target that is
 a sum of Gaussians at the GT waypoints (sigma `waypoint_sigma` metres), normalised by its max, times 10,
 optionally times an open-space mask (`heatmap_target`).
 

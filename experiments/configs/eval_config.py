@@ -1,6 +1,6 @@
 """Evaluation configuration (the `eval` section of `Config`): batch rollout bounds, baselines, intervals.
 
-Defaults follow the conventions the paper builds on (REFERENCE.md): ETPNav's planning-step limits (15 for
+Defaults follow the conventions the paper builds on (docs/reference.md): ETPNav's planning-step limits (15 for
 R2R, 25 for RxR; REVERIE as R2R), VLN-CE's 500 low-level actions per episode (`env.max_episode_steps`), a
 95 % percentile bootstrap over episodes for SR and SPL.
 """
