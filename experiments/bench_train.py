@@ -14,7 +14,7 @@ return the figures as dicts (`experiments.bench` style); the table goes to stdou
 `Lowered.compile(compiler_options=...)` (e.g. 'default;xla_gpu_autotune_level=0'; 'default' or '' = none), so
 the options' effect on compile time is measured in one process on the same program; only the first variant's
 executable is timed. --compile-only skips the timed iterations. Data loading and parameter initialisation are
-timed too (`setup` in the JSON), since on a lent machine they come out of the same time limit.
+timed too (`setup` in the JSON), since a time-bounded run pays for them out of the same wall-clock budget.
 """
 from __future__ import annotations
 

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# GPU benchmarks that explain the `paper` pretraining step's time, for a lent machine (`device` tool, <= 600 s a
-# call; carry .whl as for paper_gpu_run.sh): the perception trunk's forward + backward inside a one-step scan, with
+# GPU benchmarks that explain the `paper` pretraining step's time, designed to finish within 10 minutes (needs .whl
+# as paper_gpu_run.sh does): the perception trunk's forward + backward inside a one-step scan, with
 # both convolution implementations (model.conv_impl im2col / lax) and decoders switched off (`bench perception`;
 # VARIANTS picks which), the heatmap head's transposed convolutions (`bench upsample`), and the environment's
 # physics and panoramic rendering at the pretraining batch (`bench env`). Each benchmark writes its JSON to $OUT
 # and is cut at its share of LIMIT, so one that overruns costs only its own figures.
 #   LIMIT (s, default 540); NO_INSTALL (unset) to try it on a CPU; CONFIG (paper).
-#   BENCHES (default "perception upsample env"): which to run; "schedule" (not in the default: it takes a call of
+#   BENCHES (default "perception upsample env"): which to run; "schedule" (not in the default: it needs a run of
 #          its own) runs `bench schedule` on one batch of 32 val_unseen episodes of reduced `paper` houses (built on
 #          the host CPU first) with the untrained model, lock-step planning against quorum 0 (eval.plan_quorum).
 set -u

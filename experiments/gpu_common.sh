@@ -1,10 +1,10 @@
 # Sourced by experiments/paper_gpu_run.sh and experiments/gpu_bench.sh, so a benchmark runs under exactly the
 # settings of the run it explains (paper_gpu_run.sh's header says why each is there).
-#   gpu_install: the carried wheels (.whl) into /tmp/site (skipped with NO_INSTALL set, for a CPU try, which uses
-#                .venv's python3 where there is one), the import path (and the carried text model, .textmodel),
+#   gpu_install: the wheels in .whl/ into /tmp/site (skipped with NO_INSTALL set, for a CPU try, which uses
+#                .venv's python3 where there is one), the import path (and the packed text model, .textmodel),
 #                and the card's name in the log.
 #   gpu_xla_env: XLA without GEMM autotuning or Triton GEMM fusions; the compile cache in the working tree
-#                (git-ignored: a warm machine keeps it between calls).
+#                (git-ignored, so it stays on the machine between runs).
 #   drop_warp_noise: a filter for logs: MJX prints a line per process on failing to import the optional warp
 #                backend, which nothing here uses.
 gpu_install() {

@@ -26,7 +26,7 @@ __all__ = ["DATA_AXIS", "maybe_initialize_distributed", "make_mesh", "replicated
 
 DATA_AXIS = "data"
 # NVLink multicast stays off unless a caller sets these explicitly: on shared multi-GPU hosts a program using it
-# can take the host's GPUs out of service (the lent machines' rule). NCCL reads them when its first communicator
+# can take the host's GPUs out of service. NCCL reads them when its first communicator
 # is made, which is after this import.
 for _var, _off in (("NCCL_NVLS_ENABLE", "0"), ("TORCH_SYMM_MEM_DISABLE_MULTICAST", "1"), ("NVSHMEM_DISABLE_NVLS", "1")):
     os.environ.setdefault(_var, _off)

@@ -323,7 +323,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
 
     # The fine-tuning step and the evaluation's program compile in worker threads while the pretraining step
     # compiles and runs: XLA compiles outside the GIL, so on a multi-core host the later compiles cost no wall time
-    # (on the lent GPUs the compiles are most of a short run's time). Two workers, so the evaluation's compile does
+    # (on a GPU the compiles are most of a short run's time). Two workers, so the evaluation's compile does
     # not queue behind the fine-tuning's, only with cores to spare (on the 2-core hosts of CI and `make train` a
     # third concurrent compile has no core to run on). The fine-tuning input is spelled as shapes (its state does
     # not exist yet).

@@ -4,7 +4,7 @@ Defaults are the paper's values (Sec. 4.1, "Training Details"): pretraining 200k
 AdamW at lr 1e-4 (`optim.lr`), only the two perception modules for the first 5k iterations, then MLM / SAP
 (+ OG for SynREVERIE), one task sampled per mini-batch; fine-tuning 50k iterations at batch 8 and lr 1e-5 with
 alternating teacher forcing (weight 0.2) and student forcing (weight 1.0), BEVBert / DUET's DAgger scheme
-(REFERENCE.md), only the planner trained.
+(docs/reference.md), only the planner trained.
 
 The learning-rate schedule of each phase is `optim`'s (warm-up, shape, end ratio, betas, clipping) over that
 phase's own number of iterations: `optim.total_steps` is not read by the trainer, the phase lengths below are.
@@ -49,7 +49,7 @@ class TrainConfig:
                                          # thread while pretraining compiles and runs (experiments.train)
     # ------------------------------------------------------------------ wall-clock budgets (0: none)
     # Seconds of a phase's iterations (compilation excluded) after which the phase ends early, for runs that
-    # must fit a fixed machine lease. The cut phase counts as complete: its last checkpoint carries the
+    # must fit a fixed wall-clock allowance. The cut phase counts as complete: its last checkpoint carries the
     # phase-end name (pretrain_iters, or pretrain_iters + finetune_iters) and records `iterations_run`; its
     # learning-rate schedule, planned for the full phase, is cut short. Set perception_iters below what the
     # budget allows if stage 2 should run.
