@@ -232,8 +232,8 @@ def scan_layers(layer_fn: Callable, per_layer: Sequence, x):
     every layer), so the compiled program holds one layer body instead of n.
 
     Why: XLA's compile time grows with the program, and compile time is what a short GPU run waits for (with
-    default XLA flags an H100 had not finished compiling the `paper` pretraining step after 270 s). Scanning its 26 layers takes the
-    program from 108k to 99k StableHLO lines (CPU compile 95 s -> 86.5 s). The parameter trees stay
+    default XLA flags an H100 had not finished compiling the `paper` pretraining step after 270 s). Scanning its
+    26 layers takes the program from 108k to 99k StableHLO lines (CPU compile 95 s -> 86.5 s). The parameter trees stay
     {'l0', 'l1', ...} (checkpoints, MiniLM weight loading); the stacking is
     one concatenation per leaf inside the program and its gradient one slice. A single layer is applied
     directly (no scan), so one-layer stacks compile exactly as before."""
