@@ -1,8 +1,8 @@
 """The expert: the geodesic oracle that labels the planner's choices, and ideal low-level actions along a path.
 
 `expert_node` runs inside jit (teacher-forcing actions and labels per planning step, pretraining's SAP target).
-`reference_actions` is host code that builds VLN-CE ground-truth action files ({split}_gt.json.gz: locations, forward_steps, actions
-with 0 stop, 1 forward, 2 left, 3 right) with the same action semantics as `envs_mjx.env`.
+`reference_actions` is host code that builds VLN-CE ground-truth action files ({split}_gt.json.gz: locations,
+forward_steps, actions with 0 stop, 1 forward, 2 left, 3 right) with the same action semantics as `envs_mjx.env`.
 """
 from __future__ import annotations
 

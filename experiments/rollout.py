@@ -31,7 +31,7 @@ environment's `done` flag and counting one action, which is exactly what `NavEnv
 running its (vmapped, hence unconditional) physics branch. The evaluation env records every pose
 (`max_path_len >= max_episode_steps + 1`), so trajectories are complete.
 
-Metric conventions (REFERENCE.md, `p3nav_jax.metrics`): success within 3 m geodesic (`<=`, metrics.within_success);
+Metric conventions (docs/reference.md, `p3nav_jax.metrics`): success within 3 m geodesic (`<=`, metrics.within_success);
 SPL over the Euclidean executed path; nDTW against the episode's dense ground-truth locations (the gt file's
 `locations`, 0.25 m apart, which is what VLN-CE's NDTW measure reads), executed positions deduplicated as VLN-CE
 does; REVERIE success = the final viewpoint sees the target (`success_viewpoints`), RGS = the grounded object id
@@ -219,7 +219,8 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
             keys = jax.vmap(jax.random.fold_in)(keys0, c.t)
             ps2, act, rec = jax.lax.switch(policy_id, wrapped, params, c.ps, st, batch, tables, keys, c.t, discrete)
             hop_mask = act.hop_mask & ~act.stop[:, None] & need[:, None]
-            walk = agent_env.select_rows(need, agent_env.begin_walks(env, st, act.hops, hop_mask, discrete, nav), c.walk)
+            begun = agent_env.begin_walks(env, st, act.hops, hop_mask, discrete, nav)
+            walk = agent_env.select_rows(need, begun, c.walk)
             ps2 = agent_env.select_rows(need, ps2._replace(pred_object=act.pred_object), c.ps)
             trace = _write_step(c.trace, {"pose": st.pose, "active": need, "stop": act.stop & need,
                                           "hops": act.hops, "hop_mask": hop_mask}, c.t, need)

@@ -96,8 +96,10 @@ def _external_candidates(obs: Observation, b: int, cfg: ModelConfig) -> tuple[ja
     return jax.lax.stop_gradient(pos.astype(jnp.float32)), mask.astype(bool)
 
 
-def perceive_and_predict(params: Params, obs: Observation, cfg: ModelConfig, *, key=None, train: bool = False) -> Features:
-    """Run the trunk on one batch of observations (`observation.Observation`; its pose is not read). `key` is needed when train and dropout > 0."""
+def perceive_and_predict(params: Params, obs: Observation, cfg: ModelConfig, *, key=None,
+                         train: bool = False) -> Features:
+    """Run the trunk on one batch of observations (`observation.Observation`; its pose is not read). `key` is
+    needed when train and dropout > 0."""
     if train and cfg.dropout > 0 and key is None:
         raise ValueError("key must be a jax.random key when train=True and cfg.dropout > 0")
     rgb, depth = obs.rgb, obs.depth

@@ -1,6 +1,6 @@
 """Evaluation configuration (the `eval` section of `Config`): batch rollout bounds, baselines, intervals.
 
-Defaults follow the conventions the paper builds on (REFERENCE.md): ETPNav's planning-step limits (15 for
+Defaults follow the conventions the paper builds on (docs/reference.md): ETPNav's planning-step limits (15 for
 R2R, 25 for RxR; REVERIE as R2R), VLN-CE's 500 low-level actions per episode (`env.max_episode_steps`), a
 95 % percentile bootstrap over episodes for SR and SPL.
 """
@@ -38,7 +38,7 @@ class EvalConfig:
     # evaluation of a training run draws into {run}/pictures; N > 0 compiles that evaluation with record=True
     # (its per-step outputs kept), so the strips cost no second program, which matters where compiling is slow
     pictures: int = 0
-    # printed lines from inside the compiled rollout, one per planning round at most every rollout.LOG_EVERY_S
+    # printed lines from inside the compiled rollout, one per planning round at most every rollout.StepLog.EVERY_S
     # seconds (seconds since the batch began, episodes planned and running, low-level actions of the busiest
     # episode): shows where a long evaluation's time goes and how far a cut one got (continuous mode on a GPU,
     # where MJX physics is latency bound); it compiles a program of its own
