@@ -40,6 +40,7 @@ in its metrics; `adamw_update(guard=loss)`), so the trainer can stop with the la
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple
 
 import jax
@@ -63,8 +64,9 @@ from .fault_injection import FINETUNE_TERMS, INTERMEDIATE_TERMS, PRETRAIN_TERMS,
 from .finetune_rollout import finetune_rollout
 from .train_data import TrainData, episode_batch
 
-__all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "pretrain_optim",
-           "finetune_optim", "ground_truth_poses", "og_target", "per_example_intermediate", "sample_indices"]
+__all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "compiled_steps", "program_config",
+           "pretrain_optim", "finetune_optim", "ground_truth_poses", "og_target", "per_example_intermediate",
+           "sample_indices"]
 
 TASKS = ("mlm", "sap", "og", "none")
 PERCEPTION_MODULES = (("perception", "backbone"), ("perception", "bev_encoder"), ("perception", "object_decoder"),
@@ -346,3 +348,31 @@ def jit_steps(fns: TrainFns, mesh=None, donate: bool = False):
     pre = jax.jit(fns.pretrain_step, donate_argnums=dn, **kw)
     fin = jax.jit(fns.finetune_step, donate_argnums=dn, **kw)
     return pre, fin
+
+
+# train.* fields that only the trainer's host loop reads: runs that differ in nothing else share compiled programs
+LOOP_FIELDS = ("data_root", "compile_ahead", "pretrain_seconds", "finetune_seconds", "log_every", "ckpt_every",
+               "keep_checkpoints", "evaluate", "debug_nan_iter", "debug_nan_term")
+
+
+def program_config(cfg):
+    """cfg with everything the step programs do not read reset to its default (the name, the seed, which only
+    reaches them through the state's key, the eval section, the trainer-loop fields), so that equal program
+    configs mean equal programs."""
+    tdef = type(cfg.train)()
+    train = dataclasses.replace(cfg.train, **{f: getattr(tdef, f) for f in LOOP_FIELDS})
+    return dataclasses.replace(cfg, name="", seed=0, train=train, eval=type(cfg.eval)())
+
+
+def compiled_steps(cfg, mesh=None) -> tuple[TrainFns, Callable, Callable]:
+    """(make_train(cfg), pretrain_step, finetune_step jitted with donation) for `cfg`, one per program config in a
+    process: a second run in the same process (a time-budgeted run, a resumed one, the tests' runs) traces and
+    compiles nothing again, since JAX caches both per jitted function."""
+    return _steps(program_config(cfg), mesh)
+
+
+@functools.lru_cache(maxsize=4)
+def _steps(pcfg, mesh):
+    fns = make_train(pcfg, mesh=mesh)
+    return (fns,) + jit_steps(fns, mesh, donate=True)
+

@@ -201,7 +201,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     from .build_dataset import build as build_dataset
     from .compile_timing import compile_timed
     from .fault_injection import poison_array
-    from .make_train import jit_steps, make_train
+    from .make_train import compiled_steps
     from .train_data import load_train_data
 
     parallel.maybe_initialize_distributed()
@@ -230,8 +230,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     log(f"data: {data.ep_house.shape[0]} {tcfg.family} train episodes in {data.house_model['geom_pos'].shape[0]} "
         f"houses ({time.perf_counter() - t0:.1f} s); devices: {len(jax.devices())} x {jax.devices()[0].platform}")
 
-    fns = make_train(cfg, mesh=mesh)
-    pre_jit, fin_jit = jit_steps(fns, mesh, donate=True)
+    fns, pre_jit, fin_jit = compiled_steps(cfg, mesh)
 
     # ---------------------------------------------------------------------------------------- state
     latest = latest_checkpoint(ckdir) if resume else None

@@ -1,21 +1,28 @@
-"""Training as one program (issue 7): the CLI end to end in `tiny`, checkpoints, resume after SIGKILL, the
-non-finite stop, determinism, the 2-device data-parallel step, and the pieces with independent references.
+"""Training as one program: `run_training` end to end in `tiny`, checkpoints, the CLI's resume after SIGKILL, the
+non-finite stop, determinism, the time budget, the 2-device data-parallel step, and the pieces with independent
+references.
 
-Cost control (2 CPU cores): every compiled training step runs in a subprocess of the real CLI with XLA's
-cheap CPU code generation (`--xla_backend_optimization_level=0`), all sharing one persistent compilation cache,
-so the pretraining and fine-tuning programs are compiled once (reference run) and loaded from the cache by the
-later runs (same config -> same program; the fault injection is a runtime argument for that reason). The
-2-device check compiles its own program and runs concurrently with the reference run.
+Cost control (2 CPU cores): the reference and the time-budget runs are in-process `run_training` calls that share
+one pair of compiled steps (`make_train.compiled_steps`: runs that differ only in trainer-loop settings share their
+programs, so the second run traces and compiles nothing). The one CLI test (train, SIGKILL, `--resume`) runs the
+same programs in two subprocesses, which trace them and read XLA's executables from the persistent compilation
+cache the reference filled (the Makefile's `.jax_cache`; without one they compile their own); being the same
+executables, their losses are bit-identical to the reference's. The 2-device check compiles its own program in a
+subprocess with 2 forced host devices, beside the CLI runs (with the reference's XLA options: XLA's cheap code
+generation alone moves the first loss by some 6e-4 relative, more than the sharding does).
 
-Runs (module fixture `runs`), all `tiny` with 3 pretraining iterations (stage 1 for the first) and 2
+Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (stage 1 for the first) and F_ITERS
 fine-tuning iterations:
-  ref     uninterrupted, a checkpoint after every iteration (and the initial state)
-  killed  the same config from scratch, SIGKILLed as soon as its first mid-training checkpoint exists
-  resumed `--resume` of `killed`, with a NaN injected into the student CE at iteration 4
+  ref     in-process, uninterrupted, a checkpoint after every iteration (and the initial state)
+  budget  in-process, both phases cut by a tiny wall-clock budget after their first iteration
+  killed  CLI, the same config from scratch, SIGKILLed as soon as its first mid-training checkpoint exists
+  resumed CLI `--resume` of `killed`, with a NaN injected into the depth loss at pretraining iteration NAN_ITER
   dp2     one pretraining step from ref's initial checkpoint on 2 (forced host) devices
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
@@ -29,30 +36,33 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from p3nav_jax.layers import CHEAP_CODEGEN
-
 ROOT = Path(__file__).resolve().parent.parent
-# the subprocesses get p3nav_jax.layers.CHEAP_CODEGEN for every program, as XLA_FLAGS
-FAST_XLA = " ".join(f"--{k}={str(v).lower()}" for k, v in CHEAP_CODEGEN.items())
-P_ITERS, F_ITERS = 3, 2
+P_ITERS, F_ITERS = 4, 2
 OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
              "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
-             "train.keep_checkpoints=20", "train.log_every=1"]
-NAN_ITER = 4
+             "train.keep_checkpoints=20", "train.log_every=1", f"train.data_root={ROOT / 'data'}"]
+NAN_ITER, NAN_TERM = 3, "depth"      # a pretraining iteration: the resumed run needs the pretraining program only
 PERCEPTION = ("backbone", "bev_encoder", "object_decoder", "map_decoder")
 
 
-def _env(cache: Path, devices: int = 1) -> dict:
+def _env(cache: Path, xla_flags: str | None = None) -> dict:
     env = dict(os.environ)
-    flags = FAST_XLA + (f" --xla_force_host_platform_device_count={devices}" if devices > 1 else "")
-    env.update(XLA_FLAGS=flags, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
                PYTHONUNBUFFERED="1")
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
     return env
 
 
+def _cfg(*extra: str):
+    from experiments.configs import get_config
+    return get_config("tiny", OVERRIDES + list(extra))
+
+
 def _cmd(out: Path, *extra: str, resume: bool = False) -> list[str]:
-    sets = [a for o in OVERRIDES + list(extra) for a in ("--set", o)]
+    # one program at a time: the killed run never reaches fine-tuning, the resumed one stops before it
+    sets = [a for o in OVERRIDES + ["train.compile_ahead=false"] + list(extra) for a in ("--set", o)]
     return [sys.executable, "-m", "experiments.train", "--config", "tiny", "--out", str(out), "--no-eval", "--quiet",
             *sets] + (["--resume"] if resume else [])
 
@@ -118,24 +128,29 @@ def _losses(rec: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    from experiments.train import run_training
+    from p3nav_jax.checkpoint import list_checkpoints
     base = tmp_path_factory.mktemp("train")
     cache = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or base / "jax_cache")
-    ref, killed = base / "ref", base / "killed"
-    timings = {}
+    ref, killed, budget = base / "ref", base / "killed", base / "budget"
+    timings, quiet = {}, lambda *a: None
+
     t0 = time.time()
-    p_ref = subprocess.Popen(_cmd(ref), cwd=ROOT, env=_env(cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             text=True)
+    with contextlib.redirect_stdout(io.StringIO()):
+        run_training(_cfg(), ref, evaluate=False, progress=False, log=quiet)
+    timings["ref"] = time.time() - t0
     dp_script = base / "dp2.py"
     dp_script.write_text(_DP2)
     p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "checkpoints" / "ckpt_00000000.npz"),
-                             str(base), *OVERRIDES], cwd=ROOT, env=_env(cache, devices=2), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    ref_log, _ = p_ref.communicate(timeout=1800)
-    timings["ref"] = time.time() - t0
-    if p_ref.returncode != 0:
-        p_dp.kill()
-        p_dp.wait()
-    assert p_ref.returncode == 0, ref_log[-4000:]
+                             str(base), *OVERRIDES], cwd=ROOT,
+                            env=_env(cache, "--xla_force_host_platform_device_count=2"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    t0 = time.time()
+    budget_out = io.StringIO()          # the trainer's phase messages (progress-bar writes) go to stdout
+    with contextlib.redirect_stdout(budget_out):
+        run_training(_cfg("train.pretrain_seconds=1e-6", "train.finetune_seconds=1e-6"), budget, evaluate=False,
+                     progress=False, log=print)
+    timings["budget"] = time.time() - t0
 
     # killed: SIGKILL as soon as the first checkpoint after an iteration exists
     t0 = time.time()
@@ -148,27 +163,20 @@ def runs(tmp_path_factory):
         time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    from p3nav_jax.checkpoint import list_checkpoints
     at_kill = list_checkpoints(killed / "checkpoints")[-1][0]
     killed_records = _records(killed)
     timings["killed"] = time.time() - t0
 
-    # budget: both phases cut by a tiny wall-clock budget after their first iteration (programs from the cache)
-    budget = base / "budget"
-    p_budget = subprocess.Popen(_cmd(budget, "train.pretrain_seconds=1e-6", "train.finetune_seconds=1e-6"), cwd=ROOT,
-                                env=_env(cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     t0 = time.time()
-    p_res = subprocess.run(_cmd(killed, f"train.debug_nan_iter={NAN_ITER}", "train.debug_nan_term=ce_student",
+    p_res = subprocess.run(_cmd(killed, f"train.debug_nan_iter={NAN_ITER}", f"train.debug_nan_term={NAN_TERM}",
                                 resume=True), cwd=ROOT, env=_env(cache), capture_output=True, text=True, timeout=1800)
     timings["resumed"] = time.time() - t0
-    budget_log, _ = p_budget.communicate(timeout=1800)
-    assert p_budget.returncode == 0, budget_log[-4000:]
-    timings["budget"] = time.time() - t0
     dp_log, _ = p_dp.communicate(timeout=1800)
     assert p_dp.returncode == 0, dp_log[-4000:]
-    print("subprocess wall times (s):", timings)
+    timings["dp2"] = time.time() - t0
+    print("run wall times (s):", timings)
     return {"ref": ref, "killed": killed, "at_kill": at_kill, "killed_records": killed_records, "resumed": p_res,
-            "dp2": base, "ref_log": ref_log, "budget": budget, "budget_log": budget_log}
+            "dp2": base, "budget": budget, "budget_log": budget_out.getvalue()}
 
 
 # ---------------------------------------------------------------------------------------------- the runs
@@ -262,7 +270,7 @@ def test_resume_after_sigkill_continues_from_the_checkpoint(runs):
 def test_non_finite_loss_stops_naming_step_and_term(runs):
     res = runs["resumed"]
     assert res.returncode == 3, res.stderr[-3000:]
-    assert f"non-finite loss at iteration {NAN_ITER} (finetune)" in res.stderr and "ce_student=nan" in res.stderr
+    assert f"non-finite loss at iteration {NAN_ITER} (pretrain)" in res.stderr and f"{NAN_TERM}=nan" in res.stderr
     from p3nav_jax.checkpoint import latest_checkpoint
     last = latest_checkpoint(runs["killed"] / "checkpoints")
     assert last.endswith(f"ckpt_{NAN_ITER:08d}.npz") and last in res.stderr
