@@ -327,7 +327,7 @@ def _run_schedule(args) -> dict:
     and a check that every quorum gave every episode the same path."""
     from experiments import evaluate as EV
     from experiments import eval_data as D
-        from experiments import rollout as R
+    from experiments import rollout as R
     from experiments.configs import get_config
     from p3nav_jax import model as M
     cfg = get_config(args.config, args.set)

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from .compile_timing import parse_xla_options
 from .configs import add_config_arguments
 
 __all__ = ["bench_pretrain", "bench_finetune", "format_table", "main"]
@@ -62,26 +63,9 @@ def _setup(cfg, n_devices: int | None = None) -> Setup:
 
 
 def parse_variants(spec: str) -> list[dict]:
-    """'default;a=0,b=true' -> [{}, {'a': 0, 'b': True}]: XLA debug options per variant (ints, bools, strings)."""
-    def value(v: str):
-        if v.lower() in ("true", "false"):
-            return v.lower() == "true"
-        try:
-            return int(v)
-        except ValueError:
-            return v
-    out = []
-    for part in spec.split(";"):
-        part = part.strip()
-        opts = {}
-        if part and part != "default":
-            for kv in part.split(","):
-                if "=" not in kv:
-                    raise ValueError(f"--xla-variants: expected KEY=VALUE in {part!r}, got {kv!r}")
-                k, v = kv.split("=", 1)
-                opts[k.strip()] = value(v.strip())
-        out.append(opts)
-    return out
+    """'default;a=0,b=true' -> [{}, {'a': 0, 'b': True}]: XLA debug options per variant (`parse_xla_options`)."""
+    return [{} if part.strip() in ("", "default") else parse_xla_options(part, "--xla-variants")
+            for part in spec.split(";")]
 
 
 def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:

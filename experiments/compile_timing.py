@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-__all__ = ["compile_timed"]
+__all__ = ["compile_timed", "parse_xla_options"]
 
 
 def compile_timed(jitted, args, options: dict | None = None, count_lines: bool = False,
@@ -41,3 +41,25 @@ def _memory_gib(compiled) -> dict:
     if m is None:
         return {}
     return {k: round(getattr(m, f"{k}_size_in_bytes") / 2**30, 3) for k in ("argument", "output", "temp")}
+
+
+def parse_xla_options(spec: str, what: str = "train.xla_options") -> dict:
+    """'a=0,b=true,c=x' -> {'a': 0, 'b': True, 'c': 'x'}: XLA debug options for `Lowered.compile` (ints, bools,
+    strings); '' -> {}. what: the field named in the error."""
+    def value(v: str):
+        if v.lower() in ("true", "false"):
+            return v.lower() == "true"
+        try:
+            return int(v)
+        except ValueError:
+            return v
+    opts = {}
+    for kv in (x.strip() for x in spec.split(",")):
+        if not kv:
+            continue
+        if "=" not in kv:
+            raise ValueError(f"{what}: expected comma-separated KEY=VALUE XLA options, got {kv!r} in {spec!r}")
+        k, v = kv.split("=", 1)
+        opts[k.strip()] = value(v.strip())
+    return opts
+

@@ -29,10 +29,7 @@ from envs_mjx import agent_env
 from envs_mjx.env import EpisodeArrays, NavEnv
 from envs_mjx.expert import expert_node
 from p3nav_jax import model as model_lib
-from p3nav_jax import text as text_lib
 from p3nav_jax.layers import split_key
-from p3nav_jax.model import Instruction
-from p3nav_jax.planner import project_text
 
 __all__ = ["node_ce", "RolloutOut", "finetune_rollout"]
 
@@ -72,10 +69,10 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     b = tokens.shape[0]
     k_reset, k_loop = jax.random.split(key)
     params = {**frozen_params, "planner": planner_params}
-    # Frozen modules (text encoder, Model I) run in evaluation mode (no dropout) and carry no gradient; the
-    # planner, the only module that learns, runs in training mode (its dropout on).
-    hidden = jax.lax.stop_gradient(text_lib.encode(frozen_params["text"], tokens, tok_mask))
-    text = Instruction(hidden=hidden, mask=jnp.asarray(tok_mask) > 0, feats=project_text(planner_params, hidden))
+    # Frozen modules (text encoder, Model I) run in evaluation mode (no dropout) and carry no gradient (the gradient
+    # is taken with respect to planner_params alone); the planner, the only module that learns, runs in training
+    # mode (its dropout on). The instruction's projection T' is the planner's, so it learns.
+    text = model_lib.encode_instruction(params, tokens, tok_mask, mcfg)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, b), episode)
     agent = model_lib.init_agent_state(mcfg, b)
     nav = None

@@ -70,7 +70,7 @@ class RolloutSpec(NamedTuple):
     random_stop_prob: float
     random_min_distance: float
     random_max_distance: float
-    log_steps: bool = False      # print a line per planning step (eval.log_steps)
+    log_steps: bool = False      # print planning rounds and batches (eval.log_steps; host side: not in the program)
 
 
 def rollout_spec(cfg, families=FAMILIES, record: bool = False) -> RolloutSpec:
@@ -225,9 +225,9 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
             trace = _write_step(c.trace, {"pose": st.pose, "active": need, "stop": act.stop & need,
                                           "hops": act.hops, "hop_mask": hop_mask}, c.t, need)
             records = _write_step(c.records, rec, c.t, need)
-            if spec.log_steps:
-                jax.debug.callback(log.round, c.rounds, need.sum(), (~st.done & batch.valid).sum(),
-                                   jnp.max(jnp.where(need, c.t, -1)), st.step_count.max())
+            # always in the program, told or not by the host (StepLog.on): one program for both settings
+            jax.debug.callback(log.round, c.rounds, need.sum(), (~st.done & batch.valid).sum(),
+                               jnp.max(jnp.where(need, c.t, -1)), st.step_count.max())
             return c._replace(walk=walk, ps=ps2, pending=c.pending | need,
                               pend_stop=jnp.where(need, act.stop, c.pend_stop),
                               pend_final=jnp.where(need, c.t >= limit - 1, c.pend_final),
@@ -304,7 +304,7 @@ def _program(pcfg: _ProgramConfig, spec: RolloutSpec) -> tuple[Any, StepLog]:
 
 
 def _program_for(cfg, spec: RolloutSpec) -> tuple[Any, StepLog]:
-    return _program(_ProgramConfig(env=cfg.env, model=cfg.model, data=cfg.data), spec)
+    return _program(_ProgramConfig(env=cfg.env, model=cfg.model, data=cfg.data), spec._replace(log_steps=False))
 
 
 def rollout_fn(cfg, spec: RolloutSpec):
@@ -321,7 +321,7 @@ def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: Rol
                 quorum: float | None = None) -> list[tuple[list[HostEpisode], Any]]:
     """Run every episode (one family) in batches of cfg.eval.batch_size through the compiled program.
     tokenize(texts, max_len) -> (ids, mask) numpy; limit: planning-step limit (default the family's; a traced
-    argument, so any value runs the same program); log_steps: False silences a spec.log_steps program's lines
+    argument, so any value runs the same program); log_steps: False silences spec.log_steps's lines
     (a warm-up); quorum: the planning schedule (default cfg.eval.plan_quorum; traced, so any value runs the same
     program). -> [(episodes of the batch, RolloutOutput as numpy)]."""
     if policy not in POLICY_ID:
@@ -344,7 +344,7 @@ def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: Rol
         chunk = episodes[i:i + bs]
         ids, mask = tokenize([e.instruction for e in chunk], sizes.token_len)
         batch = stack_batch(chunk, ids, mask, sizes, bs)
-        log.begin(log_steps)
+        log.begin(spec.log_steps and log_steps)
         res = fn(params, batch, tables, POLICY_ID[policy], fam in DISCRETE_FAMILIES, limit, jax.random.fold_in(key, i),
                  quorum)
         out.append((chunk, jax.tree_util.tree_map(np.asarray, res)))

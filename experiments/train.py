@@ -199,7 +199,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
     docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch."""
     from .build_dataset import build as build_dataset
-    from .compile_timing import compile_timed
+    from .compile_timing import compile_timed, parse_xla_options
     from .fault_injection import poison_array
     from .make_train import compiled_steps
     from .train_data import load_train_data
@@ -210,6 +210,10 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     evaluate = tcfg.evaluate if evaluate is None else evaluate
     if evaluate:
         _eval_policies(cfg)             # a bad baseline name fails now, not after training
+    try:
+        xla = parse_xla_options(tcfg.xla_options)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     P, F = int(tcfg.pretrain_iters), int(tcfg.finetune_iters)
     out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
     ckdir = out / "checkpoints"
@@ -323,7 +327,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     # not exist yet).
     pool = ThreadPoolExecutor(max_workers=2 if (os.cpu_count() or 1) > 2 else 1)
     fin_future = eval_future = None
-    fin_args = lambda st: (fin_jit, (st, data, np.int32(P), poison_array(tcfg, "finetune")))
+    fin_args = lambda st: (fin_jit, (st, data, np.int32(P), poison_array(tcfg, "finetune")), xla)
     if tcfg.compile_ahead and step < P + F and F > 0:
         fin_spec = _spec(jax.eval_shape(lambda s: fns.finetune_init(s["params"], finetune_key(s["key"])), state),
                          state)
@@ -336,7 +340,7 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
             t0 = time.perf_counter()
             bar.write("compiling the pretraining step (one program for both stages) ...")
             pre_c, pre_times = compile_timed(pre_jit, (state, data, np.int32(1), np.int32(0),
-                                                       poison_array(tcfg, "pretrain")), log=bar.write)
+                                                       poison_array(tcfg, "pretrain")), xla, log=bar.write)
             timings["pretrain_compile_s"] = time.perf_counter() - t0
             timings["pretrain_compile"] = pre_times
             bar.write(f"compiled in {timings['pretrain_compile_s']:.0f} s ({_compile_detail(pre_times)})")

@@ -33,24 +33,6 @@ SPLIT = "val_unseen"
 FAMS = D.FAMILIES
 
 
-def random_params(cfg, seed=0):
-    """A random parameter tree of the model's shapes without compiling model.init (pictures only need some
-    model): LayerNorm scales 1, biases 0, weights N(0, 1 / fan_in)."""
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, s):
-        name = str(getattr(path[-1], "key", path[-1]))
-        if not np.issubdtype(s.dtype, np.floating):
-            return np.zeros(s.shape, s.dtype)
-        if name == "scale":
-            return np.ones(s.shape, s.dtype)
-        if name in ("b", "bias") or len(s.shape) == 0:
-            return np.zeros(s.shape, s.dtype)
-        fan = s.shape[0] if len(s.shape) == 2 else max(1, int(np.prod(s.shape[:-1])))
-        return (rng.standard_normal(s.shape) / math.sqrt(fan)).astype(s.dtype)
-    return jax.tree_util.tree_map_with_path(leaf, M.param_shapes(cfg.model))
-
-
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     return bd.build(CFG, tmp_path_factory.mktemp("data"), workers=1, progress=False)
@@ -62,8 +44,10 @@ def prep(root):
 
 
 @pytest.fixture(scope="module")
-def params():
-    return random_params(CFG)
+def params(tiny_params):
+    """Some finite model (pictures and the model policy need one, not a trained one); CFG's model is tiny's."""
+    assert CFG.model == get_config("tiny").model
+    return tiny_params
 
 
 @pytest.fixture(scope="module")

@@ -13,15 +13,14 @@ from p3nav_jax.layers import cheap_jit
 from p3nav_jax.observation import Observation
 from p3nav_jax.planner import planner_init
 from p3nav_jax.pretrain_heads import mlm_init, og_init
-from param_fill import fill_params
 
 CFG = get_config("tiny").model
 K, HW, L = 4, 16, 9          # views, image side, instruction length
 
 
 @pytest.fixture(scope="module")
-def agent():
-    params = fill_params(model.param_shapes(CFG), jax.random.key(11))
+def agent(tiny_params):
+    params = tiny_params
     # cheap code generation: each program runs a few times, so XLA's optimisation is compile time only
     step = cheap_jit(lambda p, s, o, t: model.agent_step(p, s, o, t, CFG))
     enc = cheap_jit(lambda p, tok, m: model.encode_instruction(p, tok, m, CFG))

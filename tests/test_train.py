@@ -8,8 +8,9 @@ programs, so the second run traces and compiles nothing). The one CLI test (trai
 same programs in two subprocesses, which trace them and read XLA's executables from the persistent compilation
 cache the reference filled (the Makefile's `.jax_cache`; without one they compile their own); being the same
 executables, their losses are bit-identical to the reference's. The 2-device check compiles its own program in a
-subprocess with 2 forced host devices, beside the CLI runs (with the reference's XLA options: XLA's cheap code
-generation alone moves the first loss by some 6e-4 relative, more than the sharding does).
+subprocess with 2 forced host devices, beside the CLI runs. Every program uses XLA's cheap code generation
+(`train.xla_options`), the 2-device one too: XLA's optimisation level alone moves the first loss by some 6e-4
+relative, more than the sharding does.
 
 Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (stage 1 for the first) and F_ITERS
 fine-tuning iterations:
@@ -36,11 +37,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from p3nav_jax.layers import CHEAP_CODEGEN
+
 ROOT = Path(__file__).resolve().parent.parent
+# every training program of this file with XLA's cheap code generation (they run a few iterations each)
+CHEAP = ",".join(f"{k}={str(v).lower()}" for k, v in CHEAP_CODEGEN.items())
 P_ITERS, F_ITERS = 4, 2
 OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
              "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
-             "train.keep_checkpoints=20", "train.log_every=1", f"train.data_root={ROOT / 'data'}"]
+             "train.keep_checkpoints=20", "train.log_every=1", f"train.data_root={ROOT / 'data'}",
+             f"train.xla_options={CHEAP}"]
 NAN_ITER, NAN_TERM = 3, "depth"      # a pretraining iteration: the resumed run needs the pretraining program only
 PERCEPTION = ("backbone", "bev_encoder", "object_decoder", "map_decoder")
 
@@ -73,6 +79,7 @@ _DP2 = textwrap.dedent("""
     import jax, numpy as np
     from experiments import parallel
     from experiments.configs import get_config
+    from experiments.compile_timing import parse_xla_options
     from experiments.make_train import jit_steps, make_train
     from experiments.train_data import load_train_data
     from p3nav_jax.checkpoint import load_checkpoint
@@ -91,7 +98,7 @@ _DP2 = textwrap.dedent("""
     fns = make_train(cfg, mesh=mesh)
     pre, _ = jit_steps(fns, mesh)
     args = (state, data, np.int32(1), np.int32(0), np.array([-1, -1], np.int32))
-    compiled = pre.lower(*args).compile()
+    compiled = pre.lower(*args).compile(compiler_options=parse_xla_options(cfg.train.xla_options))
     hlo = compiled.as_text()
     new, m = compiled(*args)
     flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v)
@@ -382,6 +389,8 @@ def test_cli_config_errors_exit_2_without_touching_disk(tmp_path, capsys):
     assert main(["--config", "tiny", "--set", "eval.train_baselines=random,oracle", "--out", str(out)]) == 2
     assert "eval.train_baselines: ['oracle']" in capsys.readouterr().err
     assert main(["--config", "no_such_preset", "--out", str(out)]) == 2
+    assert main(["--config", "tiny", "--set", "train.xla_options=level0", "--out", str(out)]) == 2
+    assert "train.xla_options: expected comma-separated KEY=VALUE" in capsys.readouterr().err
     assert not out.exists()
 
 

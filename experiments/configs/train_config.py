@@ -47,6 +47,10 @@ class TrainConfig:
     remat: bool = True                   # jax.checkpoint around every planning step (memory bound)
     compile_ahead: bool = True           # compile the fine-tuning step and the evaluation program in a worker
                                          # thread while pretraining compiles and runs (experiments.train)
+    # XLA debug options for compiling the two steps, comma-separated KEY=VALUE ('' = XLA's defaults), e.g.
+    # "xla_backend_optimization_level=0,xla_llvm_disable_expensive_passes=true" (cheap CPU code generation: the
+    # tests' short runs) or "xla_gpu_autotune_level=0"; part of the persistent compile cache's key
+    xla_options: str = ""
     # ------------------------------------------------------------------ wall-clock budgets (0: none)
     # Seconds of a phase's iterations (compilation excluded) after which the phase ends early, for runs that
     # must fit a fixed wall-clock allowance. The cut phase counts as complete: its last checkpoint carries the
