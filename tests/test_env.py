@@ -21,7 +21,7 @@ from envs_mjx.config import AgentConfig, EnvConfig, RenderConfig, SceneConfig
 from envs_mjx.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeArrays, NavEnv, stack_episodes
 from envs_mjx.scene_types import CLASS_ID, GEOM_BOX, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_SPHERE
 from envs_mjx.scenes import generate_house
-from p3nav_jax.graph_memory import floyd_warshall, graph_init
+from p3nav_jax.graph_memory import graph_init
 from p3nav_jax.layers import cheap_jit
 from reference_geometry import quat_mat
 
@@ -363,13 +363,17 @@ def test_teleport_and_observe(env, houses, episodes, fns):
 
 # --------------------------------------------------------------------------------------- expert
 def _graph(n, pos, visited, valid, adj, cur):
+    """A GraphMemory of n slots with path distances from float64 NumPy (all pairs by repeated relaxation) -> (graph,
+    the distances)."""
     g = graph_init(n, 4)
     g = g._replace(pos=jnp.asarray(pos, jnp.float32), valid=jnp.asarray(valid), visited=jnp.asarray(visited),
                    adj=jnp.asarray(adj), cur=jnp.int32(cur))
     d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
     w = np.where(adj, d, np.inf)
     w[np.eye(n, dtype=bool) & valid[:, None]] = 0.0
-    return g._replace(dist=floyd_warshall(jnp.asarray(w, jnp.float32)))
+    for k in range(n):
+        w = np.minimum(w, w[:, k, None] + w[None, k, :])
+    return g._replace(dist=jnp.asarray(w, jnp.float32)), w
 
 
 def test_expert_label_against_numpy_reference():
@@ -401,13 +405,7 @@ def test_expert_label_against_numpy_reference():
         al = np.zeros(n, bool)
         al[0] = True
         al[3:] = rng.uniform(size=n - 3) < (0.0 if case % 6 == 5 else 0.7)
-        g = _graph(n, pos, visited, valid, adj, cur)
-        # reference (float64 numpy): Dijkstra-free all-pairs by repeated relaxation
-        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-        w = np.where(adj, d, np.inf)
-        np.fill_diagonal(w, 0.0)
-        for k in range(n):
-            w = np.minimum(w, w[:, k, None] + w[None, k, :])
+        g, w = _graph(n, pos, visited, valid, adj, cur)
         d_goal = np.linalg.norm(pos - goal, axis=-1)
         here = float(np.linalg.norm(pos[cur] - goal))
         ghost = al & ~visited & (np.arange(n) > 0)
@@ -423,7 +421,8 @@ def test_expert_label_against_numpy_reference():
     ep = EpisodeArrays(model={}, geom_class=None, geom_object=None, geom_bounds=None, start_pose=None, goal_xy=None,
                        field=jnp.asarray(np.stack(fields)), field_origin=jnp.zeros((B, 2)),
                        field_resolution=jnp.full((B,), res, jnp.float32))
-    got = expert.expert_node(G, jnp.asarray(np.stack(allowed)), ep, jnp.asarray(np.stack(poses), jnp.float32), 1.5, 3.0)
+    label = cheap_jit(lambda g, al, e, xy: expert.expert_node(g, al, e, xy, 1.5, 3.0))
+    got = label(G, jnp.asarray(np.stack(allowed)), ep, jnp.asarray(np.stack(poses), jnp.float32))
     assert np.asarray(got).tolist() == refs
     assert 0 in refs and any(r > 0 for r in refs)
 

@@ -8,9 +8,10 @@ programs, so the second run traces and compiles nothing). The one CLI test (trai
 same programs in two subprocesses, which trace them and read XLA's executables from the persistent compilation
 cache the reference filled (the Makefile's `.jax_cache`; without one they compile their own); being the same
 executables, their losses are bit-identical to the reference's. The 2-device check compiles its own program in a
-subprocess with 2 forced host devices, beside the CLI runs. Every program uses XLA's cheap code generation
-(`train.xla_options`), the 2-device one too: XLA's optimisation level alone moves the first loss by some 6e-4
-relative, more than the sharding does.
+subprocess with 2 forced host devices, beside the CLI runs, with XLA's default options as the reference's (XLA's
+optimisation level alone moves the first loss by some 6e-4 relative, more than the sharding does; and its cheap
+code generation made this file slower as a whole: the steps then run slower, and compile no faster beside the
+other tests).
 
 Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (stage 1 for the first) and F_ITERS
 fine-tuning iterations:
@@ -37,16 +38,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from p3nav_jax.layers import CHEAP_CODEGEN
-
 ROOT = Path(__file__).resolve().parent.parent
-# every training program of this file with XLA's cheap code generation (they run a few iterations each)
-CHEAP = ",".join(f"{k}={str(v).lower()}" for k, v in CHEAP_CODEGEN.items())
 P_ITERS, F_ITERS = 4, 2
 OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
              "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
-             "train.keep_checkpoints=20", "train.log_every=1", f"train.data_root={ROOT / 'data'}",
-             f"train.xla_options={CHEAP}"]
+             "train.keep_checkpoints=20", "train.log_every=1", f"train.data_root={ROOT / 'data'}"]
 NAN_ITER, NAN_TERM = 3, "depth"      # a pretraining iteration: the resumed run needs the pretraining program only
 PERCEPTION = ("backbone", "bev_encoder", "object_decoder", "map_decoder")
 
