@@ -20,8 +20,6 @@ import argparse
 import functools
 import json
 import math
-import os
-import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple

@@ -29,7 +29,6 @@ from envs_mjx import agent_env
 from envs_mjx.env import EpisodeArrays, NavEnv
 from envs_mjx.expert import expert_node
 from p3nav_jax import model as model_lib
-from p3nav_jax.layers import split_key
 
 __all__ = ["node_ce", "RolloutOut", "finetune_rollout"]
 
@@ -90,7 +89,7 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
 
     def body(carry, k):
         state, agent = carry
-        k_pl, k_act = split_key(k, 2)
+        k_pl, k_act = jax.random.split(k)
         active = ~state.done
         obs = agent_env.observation(env, state, cfg, tables, house)
         feats = jax.lax.stop_gradient(model_lib.perceive(params, obs, mcfg))

@@ -351,8 +351,8 @@ def jit_steps(fns: TrainFns, mesh=None, donate: bool = False):
 
 
 # train.* fields that only the trainer's host loop reads: runs that differ in nothing else share compiled programs
-LOOP_FIELDS = ("data_root", "compile_ahead", "xla_options", "pretrain_seconds", "finetune_seconds", "log_every", "ckpt_every",
-               "keep_checkpoints", "evaluate", "debug_nan_iter", "debug_nan_term")
+LOOP_FIELDS = ("data_root", "compile_ahead", "xla_options", "pretrain_seconds", "finetune_seconds", "log_every",
+               "ckpt_every", "keep_checkpoints", "evaluate", "debug_nan_iter", "debug_nan_term")
 
 
 def program_config(cfg):

@@ -3,11 +3,11 @@
     out = rollout_fn(cfg, spec)(params, batch, tables, policy_id, discrete, step_limit, key, quorum)
 
 Every planning step of an episode asks the policy for an action (STOP, or a list of hop positions in the world
-frame) and the environment executes it: continuous mode (SynR2R-CE, SynRxR-CE) walks to each hop in turn
-(`NavEnv.walk_start` / `walk_action`: move_to hop by hop, MJX physics, low-level FORWARD / TURN actions), discrete
-mode (SynREVERIE) teleports along navigation-graph edges (each hop to the neighbouring viewpoint nearest the hop
-position). Metrics are computed at the end inside the same program (`p3nav_jax.metrics.navigation_metrics_batch`,
-`reverie_metrics_batch`).
+frame) and the environment executes it (`envs_mjx.agent_env`, the fine-tuning rollout's rules): continuous mode
+(SynR2R-CE, SynRxR-CE) walks to each hop in turn (`NavEnv.walk_start` / `walk_action`: move_to hop by hop, MJX
+physics, low-level FORWARD / TURN actions), discrete mode (SynREVERIE) teleports along navigation-graph edges (each
+hop to the neighbouring viewpoint nearest the hop position). Metrics are computed at the end inside the same program
+(`p3nav_jax.metrics.navigation_metrics_batch`, `reverie_metrics_batch`).
 
 Schedule: one `lax.while_loop` whose iteration is a planning round (if due) and then one low-level action of
 every walking episode. A planning round decides the next step of every running episode whose last step is over;
@@ -31,11 +31,11 @@ environment's `done` flag and counting one action, which is exactly what `NavEnv
 running its (vmapped, hence unconditional) physics branch. The evaluation env records every pose
 (`max_path_len >= max_episode_steps + 1`), so trajectories are complete.
 
-Metric conventions (docs/reference.md, `p3nav_jax.metrics`): success within 3 m geodesic (`<=`, metrics.within_success);
-SPL over the Euclidean executed path; nDTW against the episode's dense ground-truth locations (the gt file's
-`locations`, 0.25 m apart, which is what VLN-CE's NDTW measure reads), executed positions deduplicated as VLN-CE
-does; REVERIE success = the final viewpoint sees the target (`success_viewpoints`), RGS = the grounded object id
-equals the target id.
+Metric conventions (docs/reference.md, `p3nav_jax.metrics`): success within 3 m geodesic (`<=`,
+metrics.within_success); SPL over the Euclidean executed path; nDTW against the episode's dense ground-truth
+locations (the gt file's `locations`, 0.25 m apart, which is what VLN-CE's NDTW measure reads), executed positions
+deduplicated as VLN-CE does; REVERIE success = the final viewpoint sees the target (`success_viewpoints`), RGS = the
+grounded object id equals the target id.
 """
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ Definitions follow docs/reference.md ("Metrics", "Waypoint prediction").
 """
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp

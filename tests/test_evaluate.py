@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from envs_mjx import dataset as ds
-from envs_mjx import episodes_io as eio
 from envs_mjx.navgraph import geodesic_lookup
 from experiments import ablate as AB
 from experiments import build_dataset as bd
@@ -24,7 +23,6 @@ from experiments import rollout as R
 from experiments import tables as TB
 from experiments import visualize as VZ
 from experiments.configs import apply_overrides, get_config, to_dict
-from p3nav_jax import model as M
 from p3nav_jax.checkpoint import save_checkpoint
 
 # tiny with one train house: the evaluation splits (one val_unseen house) are those of tiny, the build is faster
