@@ -8,9 +8,10 @@ programs, so the second run traces and compiles nothing). The one CLI test (trai
 same programs in two subprocesses, which trace them and read XLA's executables from the persistent compilation
 cache the reference filled (the Makefile's `.jax_cache`; without one they compile their own); being the same
 executables, their losses are bit-identical to the reference's. The 2-device check compiles its own program in a
-subprocess with 2 forced host devices, beside the CLI runs, with XLA's cheap code generation (its sharded
-program is the file's most expensive compile at XLA's default level). The training runs keep XLA's defaults: with
-cheap code generation for them this file took longer as a whole.
+subprocess with 2 forced host devices, beside the CLI runs. Every program keeps XLA's default options: with cheap
+code generation for the training runs this file took longer as a whole, and for the 2-device program alone its
+results move away from the reference's by more than the sharding does (some 6e-4 relative on the first loss, 3e-3
+on the gradient norm, sign flips of AdamW's first update on near-zero gradients).
 
 Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (stage 1 for the first) and F_ITERS
 fine-tuning iterations:
@@ -37,10 +38,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from p3nav_jax.layers import CHEAP_CODEGEN
-
 ROOT = Path(__file__).resolve().parent.parent
-DP2_XLA = " ".join(f"--{k}={str(v).lower()}" for k, v in CHEAP_CODEGEN.items())
 P_ITERS, F_ITERS = 4, 2
 OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
              "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
@@ -147,7 +145,7 @@ def runs(tmp_path_factory):
     dp_script.write_text(_DP2)
     p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "checkpoints" / "ckpt_00000000.npz"),
                              str(base), *OVERRIDES], cwd=ROOT,
-                            env=_env(cache, DP2_XLA + " --xla_force_host_platform_device_count=2"),
+                            env=_env(cache, "--xla_force_host_platform_device_count=2"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     t0 = time.time()
     budget_out = io.StringIO()          # the trainer's phase messages (progress-bar writes) go to stdout
@@ -304,10 +302,8 @@ def test_two_device_step_equals_one_device_step(runs):
     assert info["all_reduce"] and info["param_devices"] == [0, 1]
     ref0 = _records(runs["ref"])[0]
     m = info["metrics"]
-    # within what XLA's code generation level alone changes (some 6e-4 relative on the first loss, 3e-3 on the
-    # gradient norm); a gradient not averaged over the devices (x2), or a shard's examples dropped, is off by more
-    assert m["total"] == pytest.approx(ref0["loss/total"], rel=2e-3)
-    assert m["grad_norm"] == pytest.approx(ref0["grad_norm"], rel=1e-2)
+    assert m["total"] == pytest.approx(ref0["loss/total"], rel=1e-5, abs=1e-6)
+    assert m["grad_norm"] == pytest.approx(ref0["grad_norm"], rel=1e-4)
     # parameters after the step (checkpoint 1 of the reference is the same step on one device): equal up to
     # AdamW's first update, +-lr * g / (|g| + eps), whose sign only flips for |g| ~ eps, so a tiny minority of
     # entries may differ by up to lr (2e-5 at iteration 0: warm-up 1/5 of 1e-4)
