@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from p3nav_jax.graph_memory import ghosts
+
 from .config import AgentConfig
 from .env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeArrays
 from .navgraph import geodesic_lookup
@@ -33,10 +35,9 @@ def expert_node(graph, allowed: jax.Array, episode: EpisodeArrays, pose_xy: jax.
     (B, 2) is within stop_radius of the goal (geodesic), when no ghost is choosable, or when it is inside
     success_radius and no ghost is closer to the goal than where it stands."""
     graph = jax.lax.stop_gradient(graph)
-    n = graph.valid.shape[-1]
     d_goal = node_geodesics(graph, episode)                                             # (B, N)
     d_cur = jnp.take_along_axis(graph.dist, graph.cur[:, None, None], 1)[:, 0]          # (B, N) graph path length
-    ghost = allowed.astype(bool) & graph.valid & ~graph.visited & (jnp.arange(n) != STOP)
+    ghost = allowed.astype(bool) & jax.vmap(ghosts)(graph)
     cost = jnp.where(ghost, d_cur + d_goal, jnp.inf)
     best = jnp.argmin(cost, -1).astype(jnp.int32)
     here = jax.vmap(geodesic_lookup)(episode.field, episode.field_origin, episode.field_resolution, pose_xy)
