@@ -31,8 +31,9 @@ environment's `done` flag and counting one action, which is exactly what `NavEnv
 running its (vmapped, hence unconditional) physics branch. The evaluation env records every pose
 (`max_path_len >= max_episode_steps + 1`), so trajectories are complete.
 
-Metric conventions (docs/reference.md, `p3nav_jax.metrics`): success within 3 m geodesic (`<=`,
-metrics.within_success); SPL over the Euclidean executed path; nDTW against the episode's dense ground-truth
+Metric conventions (docs/reference.md, `p3nav_jax.metrics`): success = ended by STOP (the policy's, or the forced
+one at the planning-step limit, as in ETPNav; an episode cut by `env.max_episode_steps` never succeeds, as in
+VLN-CE) within 3 m geodesic (`<=`, metrics.within_success); SPL over the Euclidean executed path; nDTW against the episode's dense ground-truth
 locations (the gt file's `locations`, 0.25 m apart, which is what VLN-CE's NDTW measure reads), executed positions
 deduplicated as VLN-CE does; REVERIE success = the final viewpoint sees the target (`success_viewpoints`), RGS = the
 grounded object id equals the target id.
@@ -273,7 +274,8 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
             st.episode, traj)
         final_geo = jax.vmap(lambda ep, xy: geodesic_lookup(ep.field, ep.field_origin, ep.field_resolution, xy))(
             st.episode, st.pose[:, :2])
-        nav = MT.navigation_metrics_batch(traj, mask, final_geo, geo, batch.shortest, batch.ref_path, batch.ref_mask)
+        nav = MT.navigation_metrics_batch(traj, mask, final_geo, geo, batch.shortest, batch.ref_path, batch.ref_mask,
+                                          ps.stopped)
         final_vp, vp_dist = nearest_viewpoint(batch, st.pose[:, :2])
         rev_success = jnp.take_along_axis(batch.success_vps, final_vp[:, None], 1)[:, 0] & (
             vp_dist <= REVERIE_GOAL_RADIUS)

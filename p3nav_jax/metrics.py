@@ -132,10 +132,10 @@ def ndtw(pred, pred_mask, ref, ref_mask, threshold: float = SUCCESS_DISTANCE) ->
     return jnp.where(jnp.isfinite(d) & (n_ref > 0), jnp.exp(-jnp.where(jnp.isfinite(d), d, 0.0) / denom), 0.0)
 
 
-def sdtw(pred, pred_mask, ref, ref_mask, final_geodesic_to_goal, threshold: float = SUCCESS_DISTANCE,
+def sdtw(pred, pred_mask, ref, ref_mask, final_geodesic_to_goal, stopped, threshold: float = SUCCESS_DISTANCE,
          radius: float = SUCCESS_DISTANCE) -> jax.Array:
-    """Success-weighted nDTW = S * nDTW with S = within_success(final geodesic distance to goal)."""
-    s = within_success(final_geodesic_to_goal, radius)
+    """Success-weighted nDTW = S * nDTW with S = stopped & within_success(final geodesic distance to goal)."""
+    s = jnp.asarray(stopped).astype(bool) & within_success(final_geodesic_to_goal, radius)
     nd = ndtw(pred, pred_mask, ref, ref_mask, threshold)
     return s.astype(nd.dtype) * nd
 
@@ -178,17 +178,19 @@ def spl(success, shortest_path_length, path_len, min_denominator: float = 0.0) -
 
 
 def navigation_metrics(traj, traj_mask, final_geodesic_to_goal, geodesic_per_step, shortest_path_length,
-                       ref_path, ref_mask, threshold: float = SUCCESS_DISTANCE,
+                       ref_path, ref_mask, stopped, threshold: float = SUCCESS_DISTANCE,
                        radius: float = SUCCESS_DISTANCE, dedup: bool = True) -> dict[str, jax.Array]:
     """R2R-CE / RxR-CE episode metrics from a padded executed trajectory.
 
     traj (T, D) visited positions (D = 2 or 3, same D as ref_path) with traj_mask (T,) prefix;
     final_geodesic_to_goal scalar; geodesic_per_step (T,) geodesic distance to goal at each visited
     point (padding ignored via traj_mask); shortest_path_length scalar l (geodesic start-goal);
-    ref_path (Lr, D) with ref_mask (Lr,) the reference path.
+    ref_path (Lr, D) with ref_mask (Lr,) the reference path; stopped: bool scalar, the agent ended the episode
+    with STOP (not cut at the step limit).
     Returns dict(sr, spl, ne, osr, ndtw, sdtw, path_length) of scalars:
-    - sr  = within_success(final geodesic); ne = final geodesic;
-    - osr = any valid visited point within the success distance (geodesic_per_step);
+    - sr  = stopped & within_success(final geodesic) (VLN-CE's success: an episode cut at the action limit
+      near the goal is a failure, it never said it had arrived); ne = final geodesic;
+    - osr = any valid visited point within the success distance (geodesic_per_step), STOP or not;
     - spl = S * l / max(p, l), p = Euclidean executed path length (habitat SPL, no floor);
     - ndtw / sdtw on `traj` after `dedup_consecutive` when dedup=True (VLN-CE convention, see there).
     """
@@ -199,7 +201,7 @@ def navigation_metrics(traj, traj_mask, final_geodesic_to_goal, geodesic_per_ste
     ne = jnp.asarray(final_geodesic_to_goal, jnp.float32)
     if ne.shape != ():
         raise ValueError(f"final_geodesic_to_goal must be a scalar, got shape {ne.shape}")
-    success = within_success(ne, radius)
+    success = jnp.asarray(stopped).astype(bool) & within_success(ne, radius)
     osr = jnp.any(traj_mask & within_success(geo, radius))
     p = path_length(traj, traj_mask)
     dtw_traj, dtw_mask = dedup_consecutive(traj, traj_mask) if dedup else (traj, traj_mask)

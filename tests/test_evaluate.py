@@ -94,7 +94,7 @@ def np_metrics(rec, ep, family):
     geo = np.asarray(_lookup(a.field, a.field_origin, a.field_resolution, pad.astype(np.float32)),
                      np.float64)[:len(xy)]
     ne = geo[-1]
-    s = float(ne <= 3.0)
+    s = float(rec["stopped"] and ne <= 3.0)     # VLN-CE: success only where the episode ended by STOP
     keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0])
     nd = math.exp(-np_dtw(xy[keep], np.asarray(ep.ref_path)) / (len(ep.ref_path) * 3.0))
     return {"ne": ne, "osr": float((geo <= 3.0).any()), "sr": s, "spl": s * l / max(p, l), "ndtw": nd,

@@ -29,9 +29,9 @@ def np_dtw(p, r):
     return t[n, m]
 
 
-def np_nav(traj, n, final_geo, geo, l, ref, m):
+def np_nav(traj, n, final_geo, geo, l, ref, m, stopped):
     p = float(np.sum(np.linalg.norm(np.diff(traj[:n].astype(np.float64), axis=0), axis=1))) if n > 1 else 0.0
-    s = float(final_geo <= 3.0)
+    s = float(stopped and final_geo <= 3.0)     # VLN-CE: success needs STOP
     # VLN-CE: keep a location only when it differs from the last kept one
     kept = []
     for q in traj[:n]:
@@ -142,8 +142,8 @@ def test_within_success_boundary():
 
 
 @settings(max_examples=20)
-@given(n=st.integers(1, LP), m=st.integers(1, LR), seed=st.integers(0, 2**31 - 1))
-def test_navigation_metrics_match_numpy(jnav, n, m, seed):
+@given(n=st.integers(1, LP), m=st.integers(1, LR), seed=st.integers(0, 2**31 - 1), stopped=st.booleans())
+def test_navigation_metrics_match_numpy(jnav, n, m, seed, stopped):
     rng = np.random.default_rng(seed)
     steps = rng.normal(size=(n, D)) * (rng.random((n, 1)) < 0.6)   # some zero steps (in-place turns)
     traj = np.cumsum(steps, axis=0).astype(np.float32)
@@ -154,8 +154,8 @@ def test_navigation_metrics_match_numpy(jnav, n, m, seed):
     l = np.float32(rng.random() * 10.0 + 0.1)
     tp, tm = pad(rng, traj, LP)
     rp, rm = pad(rng, ref, LR)
-    got = jnav(tp, tm, final_geo, geo, l, rp, rm)
-    want = np_nav(traj, n, float(final_geo), geo, float(l), ref, m)
+    got = jnav(tp, tm, final_geo, geo, l, rp, rm, stopped)
+    want = np_nav(traj, n, float(final_geo), geo, float(l), ref, m, stopped)
     assert set(got) == set(want)
     for k in want:
         np.testing.assert_allclose(float(got[k]), want[k], rtol=3e-5, atol=1e-5, err_msg=k)
@@ -168,7 +168,7 @@ def test_navigation_hand_case(jnav):
     geo = np.zeros(LP, np.float32)
     geo[:4] = [7.0, 5.0, 5.0, 3.0]
     rp, rm = pad(np.random.default_rng(5), traj[[0, 3]], LR)
-    out = jnav(tp, tm, np.float32(3.0), geo, np.float32(2.0), rp, rm)
+    out = jnav(tp, tm, np.float32(3.0), geo, np.float32(2.0), rp, rm, True)
     assert float(out["sr"]) == 1.0 and float(out["osr"]) == 1.0
     assert float(out["path_length"]) == pytest.approx(4.0)
     assert float(out["spl"]) == pytest.approx(2.0 / 4.0)
@@ -177,11 +177,15 @@ def test_navigation_hand_case(jnav):
     assert float(out["ndtw"]) == pytest.approx(np.exp(-1.0 / 3.0), rel=1e-6)
     assert float(out["sdtw"]) == pytest.approx(np.exp(-1.0 / 3.0), rel=1e-6)
     # without dedup the turn in place at x = 2 is matched a second time: DTW = 4
-    no_dedup = jnav(tp, tm, np.float32(3.0), geo, np.float32(2.0), rp, rm, dedup=False)
+    no_dedup = jnav(tp, tm, np.float32(3.0), geo, np.float32(2.0), rp, rm, True, dedup=False)
     assert float(no_dedup["ndtw"]) == pytest.approx(np.exp(-2.0 / 3.0), rel=1e-6)
     # failure: final 3.5 m, but an earlier point was within 3 m -> OSR 1, SR/SPL/SDTW 0
+    # the same walk cut at the action limit 3.0 m from the goal without STOP: a failure (VLN-CE), OSR unchanged
+    cut = jnav(tp, tm, np.float32(3.0), geo, np.float32(2.0), rp, rm, False)
+    assert (float(cut["sr"]), float(cut["spl"]), float(cut["sdtw"]), float(cut["osr"])) == (0.0, 0.0, 0.0, 1.0)
+    assert float(cut["ndtw"]) == float(out["ndtw"]) and float(cut["ne"]) == 3.0
     geo[1] = 2.5
-    out = jnav(tp, tm, np.float32(3.5), geo, np.float32(2.0), rp, rm)
+    out = jnav(tp, tm, np.float32(3.5), geo, np.float32(2.0), rp, rm, True)
     assert (float(out["sr"]), float(out["spl"]), float(out["sdtw"]), float(out["osr"])) == (0.0, 0.0, 0.0, 1.0)
 
 
@@ -192,14 +196,14 @@ def test_navigation_batch_and_bad_input(jnav):
         tp, tm = pad(rng, rng.normal(size=(rng.integers(1, LP + 1), D)), LP)
         rp, rm = pad(rng, rng.normal(size=(rng.integers(1, LR + 1), D)), LR)
         items.append((tp, tm, np.float32(rng.random() * 6), (rng.random(LP) * 6).astype(np.float32),
-                      np.float32(rng.random() * 5 + 0.5), rp, rm))
+                      np.float32(rng.random() * 5 + 0.5), rp, rm, bool(rng.random() < 0.7)))
     batched = jax.jit(M.navigation_metrics_batch)(*[np.stack(z) for z in zip(*items)])
     for i, it in enumerate(items):
         single = jnav(*it)
         for k in single:
             np.testing.assert_allclose(float(batched[k][i]), float(single[k]), rtol=1e-6, err_msg=k)
     with pytest.raises(ValueError, match="geodesic_per_step"):
-        M.navigation_metrics(*items[0][:3], np.zeros(LP + 1), *items[0][4:])
+        M.navigation_metrics(*items[0][:3], np.zeros(LP + 1), *items[0][4:])   # stopped is the last item
     with pytest.raises(ValueError, match="pred_mask"):
         M.dtw(np.zeros((3, 2)), np.ones(4, bool), np.zeros((3, 2)), np.ones(3, bool))
     with pytest.raises(ValueError, match="dimension"):
