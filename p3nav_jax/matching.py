@@ -1,11 +1,18 @@
 """Exact minimum-cost bipartite matching inside jit (Hungarian matching for set-prediction losses).
 
-`linear_sum_assignment` is the **contract** solver: the shortest-augmenting-path Hungarian algorithm
-(Kuhn-Munkres with Jonker-Volgenant style potentials, O(n^2 m) for n <= m), written with static shapes
-and `lax` loops so that it jits and vmaps. It returns the same optimum value as
-`scipy.optimize.linear_sum_assignment` (the pairs themselves may differ where optima tie).
+`linear_sum_assignment` is the **contract** solver. It returns the same optimum value as
+`scipy.optimize.linear_sum_assignment`; where optima tie, the pairs may differ. It has two methods:
+ - "closure" (the default): successive shortest augmenting paths, each found by min-plus doubling
+   (`_solve_wide_closure`). Every loop has a static trip count and no step depends on the data, so one call
+   on a GPU is a fixed sequence of kernels with no host round trip, and a vmapped call solves a whole batch in
+   the same n iterations.
+ - "dijkstra": the shortest-augmenting-path Hungarian algorithm (Kuhn-Munkres with Jonker-Volgenant style
+   potentials, O(n^2 m) for n <= m) with data-dependent `lax.while_loop`s (`_solve_wide_dijkstra`). It is the
+   cheapest in operations but launches a loop iteration per column step. It stays as the benchmarks' baseline
+   and as a second solver for the tests.
 
-`masked_assignment` solves padded problems (padded ground-truth boxes or queries), see its docstring.
+`masked_assignment` solves padded problems (padded ground-truth boxes or queries), see its docstring, and
+`masked_assignment_batched` solves a batch of them (e.g. every pose of a mini-batch) in one call.
 """
 from __future__ import annotations
 
@@ -13,8 +20,102 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+METHODS = ("closure", "dijkstra")
 
-def _solve_wide(cost: jax.Array) -> jax.Array:
+
+def _ceil_log2(x: int) -> int:
+    """Smallest s >= 0 with 2**s >= x (x >= 1; 0 for x <= 1)."""
+    return max(x - 1, 0).bit_length()
+
+
+def _lex_relax(dist: jax.Array, hops: jax.Array, d: jax.Array, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One min-plus product in the (length, hops) lexicographic order: walks of dist/hops (..., n, k) followed by
+    walks of d/h (k, n) -> (..., n) shortest total length and, among the walks of that length, fewest hops."""
+    cand = dist[..., :, None] + d                                       # (..., k, n)
+    best = cand.min(-2)
+    tied = cand == best[..., None, :]
+    return best, jnp.where(tied, hops[..., :, None] + h, jnp.iinfo(jnp.int32).max).min(-2)
+
+
+def _path_rows(parent: jax.Array, last: jax.Array) -> jax.Array:
+    """(n,) bool: `last` and its ancestors under `parent` (n,) int32, a forest whose roots are their own parents
+    and whose depths are < n. parent^t(last) for t = 0..n-1 by pointer doubling: ceil(log2 n) gathers, no loop."""
+    n = parent.shape[0]
+    t = jnp.arange(n)
+    node, jump = jnp.full((n,), last, jnp.int32), parent
+    for b in range(_ceil_log2(n)):
+        node = jnp.where((t >> b) & 1, jump[node], node)
+        jump = jump[jump]
+    return jnp.zeros((n,), bool).at[node].set(True)
+
+
+def _solve_wide_closure(cost: jax.Array) -> jax.Array:
+    """Column of each row for an (n, m) cost with n <= m: (n,) int32. Loop-free in the data: n iterations of
+    fixed work.
+
+    Successive shortest paths (the Hungarian method without potentials). Invariant: after rows 0..i-1 have
+    entered, `col` matches them at minimum cost among all matchings of exactly those rows. Row i enters through a
+    shortest augmenting path in the residual graph: row r -> free column j costs c[r, j]; row r -> row r' (taking
+    the column of r', which moves on) costs W[r, r'] = c[r, col(r')] - c[r', col(r')]. Augmenting along a shortest
+    such path keeps the invariant (the standard successive-shortest-path theorem), so after n rows `col` is
+    optimal.
+
+    Why static trip counts are exact. By the invariant the residual graph of rows 0..i-1 has no negative cycle (it
+    would give a cheaper matching of the same rows); row i has no incoming edge (it is unmatched) and free columns
+    have no outgoing edge, so shortest walks from row i are simple paths through at most the i matched rows: <= i
+    <= n - 1 row-to-row edges. Min-plus doubling (the walk length bound 1, 2, 4, ..., 2^s with
+    s = ceil(log2(n - 1))) therefore gives the exact distances from row i to every matched row, with s - 1
+    squarings of W and s vector products, unrolled. One last product with c reaches the free columns; the
+    cheapest free column j* ends the path (lowest index on ties).
+
+    Extracting the path without a data-dependent loop. The products run in the (length, hops) lexicographic
+    order, so each row gets the hop count of a fewest-hop shortest walk; its predecessor is the row of strictly
+    fewer hops minimising dist + W (lowest index on ties). In exact arithmetic the predecessor attains the distance
+    (the row before it on a fewest-hop shortest path has exactly one hop less), and since hops strictly decrease
+    the predecessors form a tree rooted at row i (depth <= n - 1) even where zero-length cycles tie, so
+    `_path_rows` finds the path's rows by pointer doubling and every row on it takes the column of its successor.
+
+    Work per row: O(n^3 log n) for the squarings (one (n, n, n) broadcast per squaring), O(n m) for the columns.
+    Costs must be finite.
+    """
+    n, m = cost.shape
+    dtype = cost.dtype
+    inf = jnp.asarray(jnp.inf, dtype)
+    big_hops = 1 << 20                                      # > any hop count; sums of two stay in int32
+    rows = jnp.arange(n, dtype=jnp.int32)
+    same = rows[:, None] == rows[None, :]
+    s = _ceil_log2(n - 1) if n > 1 else 0
+
+    def add_row(i, carry):
+        col, free = carry                                  # (n,) column of rows < i; (m,) columns not yet taken
+        matched = rows < i
+        w = jnp.take_along_axis(cost, jnp.broadcast_to(col, (n, n)), 1) - cost[rows, col][None, :]
+        # Row-to-row edges from rows <= i into matched rows; rows > i have not entered and take no part.
+        edge = (rows[:, None] <= i) & matched[None, :] & ~same
+        d = jnp.where(edge, w, jnp.where(same & (rows[:, None] <= i), 0.0, inf)).astype(dtype)
+        h = jnp.where(edge, 1, jnp.where(same, 0, big_hops)).astype(jnp.int32)
+        dist, hops = d[i], h[i]                            # walks of <= 1 edge from row i
+        for k in range(s):                                  # after step k: walks of <= 2^(k+1) edges
+            dist, hops = _lex_relax(dist, hops, d, h)
+            if k + 1 < s:
+                d, h = _lex_relax(d, h, d, h)
+        # Predecessor of each matched row: a row of strictly fewer hops, so the predecessors form a tree.
+        fewer = (hops[:, None] < hops[None, :]) & (rows[:, None] <= i) & ~same
+        pred = jnp.argmin(jnp.where(fewer, dist[:, None] + w, inf), 0).astype(jnp.int32)
+        reach = jnp.where(free[None, :] & (rows[:, None] <= i), dist[:, None] + cost, inf)   # (n, m)
+        j_end = jnp.argmin(reach.min(0)).astype(jnp.int32)
+        last = jnp.argmin(reach[:, j_end]).astype(jnp.int32)
+        parent = jnp.where(matched, pred, rows)
+        on_path = _path_rows(parent, last) & matched
+        # Each matched row on the path hands its column to its predecessor; the last row takes j_end.
+        col = col.at[jnp.where(on_path, pred, n)].set(col, mode="drop").at[last].set(j_end)
+        return col, free.at[j_end].set(False)
+
+    col, _ = lax.fori_loop(0, n, add_row, (jnp.zeros((n,), jnp.int32), jnp.ones((m,), bool)))
+    return col
+
+
+def _solve_wide_dijkstra(cost: jax.Array) -> jax.Array:
     """Column of each row for an (n, m) cost with n <= m: (n,) int32.
 
     Rows enter one at a time; each entry runs Dijkstra over reduced costs c - u - v from the new row
@@ -70,14 +171,21 @@ def _solve_wide(cost: jax.Array) -> jax.Array:
     return col_of_row[1:] - 1
 
 
-def linear_sum_assignment(cost: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+
+
+def linear_sum_assignment(cost: jax.Array, method: str = "closure") -> tuple[jax.Array, jax.Array]:
     """Minimum-cost assignment of an (n, m) cost: (rows, cols), each (min(n, m),) int32, rows ascending.
 
     Costs must be finite (use a large finite value for forbidden pairs). Each row (n <= m) or column
-    (n > m) first has its minimum subtracted, which leaves the optimum unchanged and keeps the
-    potentials small for large-valued costs. Integer costs are solved in the default float dtype.
+    (n > m) first has its minimum subtracted, which leaves the optimum unchanged and keeps the path
+    lengths (method "closure") or potentials ("dijkstra") small for large-valued costs. Integer costs
+    are solved in the default float dtype.
     The result is piecewise constant in the cost, so no gradient flows into the solver.
     """
+    _check_method(method)
     cost = lax.stop_gradient(jnp.asarray(cost))
     if cost.ndim != 2:
         raise ValueError(f"cost must be a 2-d (n, m) array, got shape {cost.shape}")
@@ -87,11 +195,12 @@ def linear_sum_assignment(cost: jax.Array) -> tuple[jax.Array, jax.Array]:
     k = min(n, m)
     if k == 0:
         return jnp.zeros((0,), jnp.int32), jnp.zeros((0,), jnp.int32)
+    solve = _solve_wide_closure if method == "closure" else _solve_wide_dijkstra
     if n <= m:
-        cols = _solve_wide(cost - cost.min(1, keepdims=True))
+        cols = solve(cost - cost.min(1, keepdims=True))
         return jnp.arange(n, dtype=jnp.int32), cols
     # Tall problem: solve the transpose (columns become rows), then order the pairs by original row.
-    rows = _solve_wide((cost - cost.min(0, keepdims=True)).T)
+    rows = solve((cost - cost.min(0, keepdims=True)).T)
     order = jnp.argsort(rows)
     return rows[order], jnp.arange(m, dtype=jnp.int32)[order]
 
@@ -130,20 +239,41 @@ def drop_padded_pairs(rows: jax.Array, cols: jax.Array, row_mask: jax.Array, col
     return jnp.full(row_mask.shape, -1, jnp.int32).at[rows].set(jnp.where(keep, cols, -1))
 
 
-def masked_assignment(cost: jax.Array, row_mask: jax.Array, col_mask: jax.Array) -> jax.Array:
+def masked_assignment(cost: jax.Array, row_mask: jax.Array, col_mask: jax.Array,
+                      method: str = "closure") -> jax.Array:
     """Optimal matching among valid rows and columns of a padded problem: (n,) int32 column per row, -1 = none.
 
     cost (n, m); row_mask (n,) and col_mask (m,) bool, True = valid (e.g. real ground-truth boxes).
     Pairs touching padding get a prohibitive cost (`padded_cost`), so padding is never matched while a
     valid pair is available; pairs that still hit padding are dropped. Values in padded entries are
-    ignored.
+    ignored. `method` as in `linear_sum_assignment`.
     """
+    _check_method(method)
     cost = jnp.asarray(cost)
     _check_masks(cost, row_mask, col_mask)
     if min(cost.shape) == 0:
         return jnp.full((cost.shape[0],), -1, jnp.int32)
-    rows, cols = linear_sum_assignment(padded_cost(cost, row_mask, col_mask))
+    rows, cols = linear_sum_assignment(padded_cost(cost, row_mask, col_mask), method)
     return drop_padded_pairs(rows, cols, row_mask, col_mask)
+
+
+def masked_assignment_batched(cost: jax.Array, row_mask: jax.Array, col_mask: jax.Array,
+                              method: str = "closure") -> jax.Array:
+    """`masked_assignment` of B independent padded problems in one call: cost (B, n, m), row_mask (B, n) and
+    col_mask (B, m) bool -> (B, n) int32 column per row, -1 = none.
+
+    With the default method the whole batch runs the same min(n, m) solver iterations (vmapped), so matching
+    every pose of a mini-batch at once costs one solve's kernels, not one per pose."""
+    _check_method(method)
+    cost = jnp.asarray(cost)
+    if cost.ndim != 3:
+        raise ValueError(f"cost must be a 3-d (B, n, m) array, got shape {cost.shape}")
+    b, n, m = cost.shape
+    if jnp.shape(row_mask) != (b, n) or jnp.shape(col_mask) != (b, m):
+        raise ValueError(f"row_mask must be ({b}, {n}) and col_mask ({b}, {m}), got {jnp.shape(row_mask)} and "
+                         f"{jnp.shape(col_mask)}")
+    solve = lambda c, r, k: masked_assignment(c, r, k, method)
+    return jax.vmap(solve)(cost, jnp.asarray(row_mask, bool), jnp.asarray(col_mask, bool))
 
 
 # The task brief's name for the padded helper.

@@ -14,11 +14,11 @@ centre as sigmoid(inverse_sigmoid(reference) + delta) in normalised BEV coordina
 metres; sizes as logs; sin and cos unnormalised (BEVFormer). The regression loss works on the encoded box
 (cx, cy, log w, log l, sin, cos, log h) (`target_encoding.encode_boxes`), as BEVFormer's `normalize_bbox`.
 
-Loss (docs/reference.md "Detection loss"): per sample, Hungarian matching (`matching.masked_assignment`, padded GT
-never matched) with cost obj_cls_weight * focal cost + obj_box_weight * L1 cost of encoded boxes; then sigmoid
-focal loss (gamma, alpha; weight obj_cls_weight) over all queries and classes with the matched classes as
-positives, and L1 (weight obj_box_weight) over matched pairs; both normalised by the number of valid GT boxes in
-the batch (at least 1), as BEVFormer's avg_factor = num_total_pos.
+Loss (docs/reference.md "Detection loss"): per sample, Hungarian matching (the whole batch in one
+`matching.masked_assignment_batched` call, padded GT never matched) with cost obj_cls_weight * focal cost +
+obj_box_weight * L1 cost of encoded boxes; then sigmoid focal loss (gamma, alpha; weight obj_cls_weight) over all
+queries and classes with the matched classes as positives, and L1 (weight obj_box_weight) over matched pairs; both
+normalised by the number of valid GT boxes in the batch (at least 1), as BEVFormer's avg_factor = num_total_pos.
 
 Classes: indices into envs_mjx.scene_types.OBJECT_CLASSES (`cfg.num_object_classes` of them), no background class
 (sigmoid classification).
@@ -34,7 +34,7 @@ from .blocks import check_bev, query_decoder_layers, query_decoder_layers_init
 from .config import ModelConfig
 from .geometry import normalized_to_xy
 from .layers import Params, dense, dense_init, init_program, mlp, mlp_init
-from .matching import masked_assignment
+from .matching import masked_assignment_batched
 from .target_encoding import LOG_SIZE_MAX, LOG_SIZE_MIN, encode_boxes
 
 def inverse_sigmoid(x: jax.Array, eps: float = 1e-5) -> jax.Array:
@@ -103,14 +103,21 @@ def focal_cost(logits: jax.Array, gt_cls: jax.Array, alpha: float, gamma: float,
     return (pos - neg)[:, gt_cls]
 
 
+def match_cost(logits: jax.Array, boxes: jax.Array, gt_cls: jax.Array, gt_box: jax.Array,
+               cfg: ModelConfig) -> jax.Array:
+    """Matching cost of one sample: logits (N, C), boxes (N, 7), gt_cls (M,), gt_box (M, 7) -> (N, M)."""
+    l1 = jnp.abs(encode_boxes(boxes)[:, None, :] - encode_boxes(gt_box)[None, :, :]).sum(-1)
+    return cfg.obj_cls_weight * focal_cost(logits, gt_cls, cfg.focal_alpha, cfg.focal_gamma) + cfg.obj_box_weight * l1
+
+
 def match_objects(logits: jax.Array, boxes: jax.Array, gt_cls: jax.Array, gt_box: jax.Array, gt_mask: jax.Array,
                   cfg: ModelConfig) -> jax.Array:
-    """Hungarian matching of one sample: logits (N, C), boxes (N, 7), gt_cls (M,), gt_box (M, 7), gt_mask (M,)
-    -> (N,) int32 GT index per query, -1 for unmatched queries. No gradient flows through the matching."""
+    """Hungarian matching of a batch in one solver call: logits (B, N, C), boxes (B, N, 7), gt_cls (B, M),
+    gt_box (B, M, 7), gt_mask (B, M) -> (B, N) int32 GT index per query, -1 for unmatched queries. No gradient
+    flows through the matching."""
     logits, boxes = jax.lax.stop_gradient(logits), jax.lax.stop_gradient(boxes)
-    l1 = jnp.abs(encode_boxes(boxes)[:, None, :] - encode_boxes(gt_box)[None, :, :]).sum(-1)
-    cost = cfg.obj_cls_weight * focal_cost(logits, gt_cls, cfg.focal_alpha, cfg.focal_gamma) + cfg.obj_box_weight * l1
-    return masked_assignment(cost, jnp.ones(logits.shape[0], bool), gt_mask.astype(bool))
+    cost = jax.vmap(lambda *a: match_cost(*a, cfg))(logits, boxes, gt_cls, gt_box)              # (B, N, M)
+    return masked_assignment_batched(cost, jnp.ones(logits.shape[:2], bool), gt_mask.astype(bool))
 
 
 def detection_loss(logits: jax.Array, boxes: jax.Array, gt_cls: jax.Array, gt_box: jax.Array, gt_mask: jax.Array,
@@ -128,7 +135,7 @@ def detection_loss(logits: jax.Array, boxes: jax.Array, gt_cls: jax.Array, gt_bo
                          f"got {gt_cls.shape}, {gt_box.shape}, {gt_mask.shape}")
     gt_mask = gt_mask.astype(bool)
     gt_cls = jnp.clip(gt_cls.astype(jnp.int32), 0, logits.shape[-1] - 1)
-    assign = jax.vmap(lambda *a: match_objects(*a, cfg))(logits, boxes, gt_cls, gt_box, gt_mask)
+    assign = match_objects(logits, boxes, gt_cls, gt_box, gt_mask, cfg)
     matched = assign >= 0                                                    # (B, N)
     idx = jnp.maximum(assign, 0)
     tgt_cls = jnp.take_along_axis(gt_cls, idx, 1)                            # (B, N)

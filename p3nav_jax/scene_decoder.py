@@ -9,9 +9,9 @@ reference point, FFN. Queries unmatched to a waypoint are dropped: S_hat = outpu
 the candidate mask (B, P, C). A Linear head maps S_hat to the map-latent space (B, P, C_m).
 
 Loss (`scene_loss`): predicted candidates are matched to GT waypoints by planar distance
-(`matching.masked_assignment`, invalid candidates / GT never matched; pairs farther than scene_match_max_dist are
-dropped), then MSE of the predicted latent against the GT waypoint's future map latent, averaged over matched
-pairs of the batch. Candidate positions carry no gradient (NMS is an argmax).
+(`matching.masked_assignment_batched`, invalid candidates / GT never matched; pairs farther than
+scene_match_max_dist are dropped), then MSE of the predicted latent against the GT waypoint's future map latent,
+averaged over matched pairs of the batch. Candidate positions carry no gradient (NMS is an argmax).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from .blocks import check_bev, query_decoder_layers, query_decoder_layers_init
 from .config import ModelConfig
 from .geometry import xy_to_normalized
 from .layers import Params, dense, dense_init, init_program, mlp, mlp_init
-from .matching import masked_assignment
+from .matching import masked_assignment_batched
 
 
 def check_scene_sizes(cfg: ModelConfig) -> None:
@@ -70,7 +70,7 @@ def match_waypoints(cand_pos: jax.Array, cand_mask: jax.Array, wp_pos: jax.Array
     """(B, P) index of the GT waypoint matched to each candidate, -1 when unmatched (minimum total distance)."""
     cand_pos, wp_pos = jax.lax.stop_gradient(cand_pos), jax.lax.stop_gradient(wp_pos)
     dist = jnp.linalg.norm(cand_pos[:, :, None] - wp_pos[:, None], axis=-1)            # (B, P, Pg)
-    assign = jax.vmap(masked_assignment)(dist, cand_mask.astype(bool), wp_mask.astype(bool))
+    assign = masked_assignment_batched(dist, cand_mask.astype(bool), wp_mask.astype(bool))
     d = jnp.take_along_axis(dist, jnp.maximum(assign, 0)[..., None], 2)[..., 0]
     return jnp.where((assign >= 0) & (d <= cfg.scene_match_max_dist), assign, -1)
 

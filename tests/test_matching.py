@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment as scipy_lsa
 
-from p3nav_jax.matching import drop_padded_pairs, linear_sum_assignment, masked_assignment, padded_cost
+from p3nav_jax.matching import linear_sum_assignment, masked_assignment, masked_assignment_batched
 
 lsa_jit = jax.jit(linear_sum_assignment)
 
@@ -36,16 +36,16 @@ def check_optimal(cost, rows, cols, rtol=1e-6):
     assert abs(cost[rows, cols].sum() - want) <= rtol * np.abs(cost).sum(), (cost[rows, cols].sum(), want)
 
 
-def _solve_batch(costs, row_mask, col_mask):
-    """Plain problems costs[:4] and padded problems (costs[4:], masks) in one vmapped solve."""
-    padded = jax.vmap(padded_cost)(costs[4:], row_mask, col_mask)
-    rows, cols = jax.vmap(linear_sum_assignment)(jnp.concatenate([costs[:4], padded]))
-    return rows[:4], cols[:4], jax.vmap(drop_padded_pairs)(rows[4:], cols[4:], row_mask, col_mask)
+# The batched padded API serves plain problems too (all-True masks): one compiled program per shape.
+solve_batch = jax.jit(masked_assignment_batched)
+SHAPES = [(1, 1), (3, 7), (7, 3), (6, 6)]      # a few fixed shapes: each one is a compilation
 
 
-# One compiled program per drawn shape serves the plain solver and the padded one (XLA compilation
-# dominates this file's run time; masked_assignment itself is this composition, tested by hand below).
-solve_batch = jax.jit(_solve_batch)
+def pairs_of(got):
+    """(n,) column per row (-1 none) -> (rows, cols) int32 arrays of the matched pairs."""
+    got = np.asarray(got)
+    rows = np.flatnonzero(got >= 0).astype(np.int32)
+    return rows, got[rows].astype(np.int32)
 
 
 def check_masked(cost, row_mask, col_mask, got):
@@ -62,9 +62,10 @@ def check_masked(cost, row_mask, col_mask, got):
         assert abs(total - sub[r, c].sum()) <= 1e-6 * np.abs(sub).sum(), (total, sub[r, c].sum())
 
 
-@settings(max_examples=15)     # each new (n, m) costs a compilation
-@given(n=st.integers(1, 8), m=st.integers(1, 8), seed=st.integers(0, 2**31 - 1))
-def test_vmapped_and_masked_match_scipy(n, m, seed):
+@settings(max_examples=12)
+@given(shape=st.sampled_from(SHAPES), seed=st.integers(0, 2**31 - 1))
+def test_batched_plain_and_masked_match_scipy(shape, seed):
+    n, m = shape
     rng = np.random.default_rng(seed)
     costs = cost_batch(rng, n, m)
     row_mask = rng.random((4, n)) < 0.7
@@ -72,12 +73,14 @@ def test_vmapped_and_masked_match_scipy(n, m, seed):
     row_mask[0], col_mask[0] = True, True       # nothing padded: must be a full optimal matching
     # Padding entries hold tempting (very low) costs: they must still never be matched.
     padded = np.where(row_mask[:, :, None] & col_mask[:, None, :], costs, -1e3 * np.abs(costs).max())
-    rows, cols, match = solve_batch(jnp.asarray(np.concatenate([costs, padded])), jnp.asarray(row_mask),
-                                    jnp.asarray(col_mask))
+    all_valid = np.ones((4, n), bool), np.ones((4, m), bool)
+    match = np.asarray(solve_batch(jnp.asarray(np.concatenate([costs, padded])),
+                                   jnp.asarray(np.concatenate([all_valid[0], row_mask])),
+                                   jnp.asarray(np.concatenate([all_valid[1], col_mask]))))
     for b in range(4):
         # Integer-valued batches (1 and 3) are exact in float32: demand the exact optimum there.
-        check_optimal(costs[b], rows[b], cols[b], rtol=0.0 if b % 2 else 1e-6)
-        check_masked(padded[b], row_mask[b], col_mask[b], np.asarray(match[b]))
+        check_optimal(costs[b], *pairs_of(match[b]), rtol=0.0 if b % 2 else 1e-6)
+        check_masked(padded[b], row_mask[b], col_mask[b], match[4 + b])
 
 
 @pytest.mark.parametrize("shape", [(5, 5), (3, 7), (7, 3)])
@@ -133,3 +136,36 @@ def test_masked_assignment_all_padding_and_hand_case():
         [0, 2],         # column 1 padded: row 1 takes column 2 (cost 1), not its cheap padded column
         [-1, 1],        # row 0 padded: row 1 keeps its best column
     ])
+
+
+def test_longest_augmenting_paths_and_solvers_agree():
+    """c[r, j] = (r + 1) * j: each entering row takes column 0 and pushes every earlier row one column on, so row
+    16 of 17 needs a 16-edge path, exactly the 2^4 walk bound of the doubling (one doubling fewer would fail)."""
+    n = 17
+    staircase = np.outer(np.arange(1, n + 1), np.arange(n)).astype(np.float32)
+    rng = np.random.default_rng(3)
+    costs = np.stack([staircase, rng.integers(0, 2, (n, n)), np.full((n, n), 2.0)]).astype(np.float32)
+    for method in ("closure", "dijkstra"):
+        rows, cols = jax.jit(jax.vmap(lambda c: linear_sum_assignment(c, method)))(jnp.asarray(costs))
+        for b in range(len(costs)):
+            check_optimal(costs[b], rows[b], cols[b], rtol=0.0)
+        np.testing.assert_array_equal(np.asarray(cols[0]), np.arange(n)[::-1])     # the unique optimum
+
+
+def test_closure_solver_has_no_data_dependent_loop():
+    """The default solver's only loop is the fori_loop over rows with a static trip count (a scan), so a GPU never
+    waits on the host for a loop condition; the Dijkstra solver keeps its while loops."""
+    args = jnp.zeros((2, 4, 6)), jnp.ones((2, 4), bool), jnp.ones((2, 6), bool)
+    closure = str(jax.make_jaxpr(masked_assignment_batched)(*args))
+    dijkstra = str(jax.make_jaxpr(lambda *a: masked_assignment_batched(*a, method="dijkstra"))(*args))
+    assert "while[" not in closure and "scan[" in closure
+    assert "while[" in dijkstra
+
+
+def test_batched_bad_input():
+    with pytest.raises(ValueError, match=r"cost must be a 3-d \(B, n, m\)"):
+        masked_assignment_batched(jnp.zeros((3, 4)), jnp.ones((3,), bool), jnp.ones((4,), bool))
+    with pytest.raises(ValueError, match=r"row_mask must be \(2, 3\)"):
+        masked_assignment_batched(jnp.zeros((2, 3, 4)), jnp.ones((3,), bool), jnp.ones((2, 4), bool))
+    with pytest.raises(ValueError, match="method must be one of closure, dijkstra"):
+        linear_sum_assignment(jnp.zeros((3, 4)), method="auction")
