@@ -37,8 +37,9 @@ Overflow policy (`cfg.graph_overflow`), used when no slot is free:
 
 Distances: edges are undirected with the Euclidean length between their end nodes (recomputed from the
 current positions, so running means are reflected); `update_distances` recomputes all-pairs shortest path
-lengths by a Floyd-Warshall over the N slots (O(N^3), bounded) whose intermediate nodes are visited ones: a ghost
-is only ever the end of a route (ETPNav plans routes over visited nodes; a ghost's navigability is unconfirmed).
+lengths over the N slots by min-plus squaring (`all_pairs_shortest`, O(N^3 log N), no serial loop) over paths
+whose intermediate nodes are visited ones: a ghost is only ever the end of a route (ETPNav plans routes over
+visited nodes; a ghost's navigability is unconfirmed).
 Unreachable pairs, empty slots and every pair with STOP other than (0, 0) have distance inf.
 
 `shortest_path` gives the hop list from the current node to a target, so the environment can execute a far
@@ -52,6 +53,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig
+from .min_plus import closure, iterates
 
 STOP = 0
 NO_NODE = -1
@@ -225,9 +227,16 @@ def edge_weights(g: GraphMemory) -> jax.Array:
     return jnp.where(jnp.eye(n, dtype=bool) & g.valid[:, None], 0.0, w)
 
 
-def floyd_warshall(w: jax.Array, via: jax.Array | None = None) -> jax.Array:
+def all_pairs_shortest(w: jax.Array, via: jax.Array | None = None) -> jax.Array:
     """All-pairs shortest path lengths of a (N, N) non-negative weight matrix (inf = no edge), over paths whose
-    intermediate nodes all satisfy `via` (N,) bool (default: any node)."""
+    intermediate nodes all satisfy `via` (N,) bool (default: any node): `min_plus.closure`, ceil(log2(N - 1))
+    vectorised squarings (7 for N = 100) with no serial loop. The same lengths as `floyd_warshall` up to
+    rounding (sums are formed in another order)."""
+    return closure(w, via)
+
+
+def floyd_warshall(w: jax.Array, via: jax.Array | None = None) -> jax.Array:
+    """`all_pairs_shortest` by Floyd-Warshall: an N-step serial loop (the benchmarks' baseline)."""
     via = jnp.ones(w.shape[0], bool) if via is None else via
 
     def relax(k, d):
@@ -238,7 +247,7 @@ def floyd_warshall(w: jax.Array, via: jax.Array | None = None) -> jax.Array:
 def update_distances(g: GraphMemory) -> GraphMemory:
     """Path lengths through visited nodes only (ETPNav routes over visited nodes; a ghost is an end point,
     never a way point, as its navigability is not confirmed)."""
-    return g._replace(dist=floyd_warshall(edge_weights(g), visited_nodes(g)))
+    return g._replace(dist=all_pairs_shortest(edge_weights(g), visited_nodes(g)))
 
 
 def graph_step(g: GraphMemory, pose_xy: jax.Array, emb: jax.Array, cand_pos: jax.Array, cand_mask: jax.Array,
@@ -261,13 +270,37 @@ def target_mask(g: GraphMemory) -> jax.Array:
     return (jnp.arange(g.valid.shape[0]) == STOP) | (ghosts(g) & reach)
 
 
+def _next_hops(g: GraphMemory, t: jax.Array) -> jax.Array:
+    """(N,) int32: for each node u the hop toward target t, the neighbour v minimising w(u, v) + dist(v, t) over
+    the visited neighbours and t itself (lowest index on ties); t maps to itself."""
+    n = g.valid.shape[0]
+    is_t = jnp.arange(n) == t
+    cost = jnp.where(g.adj & (g.visited | is_t)[None, :], edge_weights(g) + g.dist[:, t][None, :], jnp.inf)
+    return jnp.where(is_t, t, jnp.argmin(cost, 1)).astype(jnp.int32)
+
+
 def shortest_path(g: GraphMemory, target: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Hop list from the current node to `target`: (hops (N - 1,) int32 padded with -1, number of hops).
 
     hops[0] is the first node to move to and hops[n - 1] == target; the current node is not listed. Empty for
     STOP, for the current node itself and for unreachable targets. Each hop is the neighbour v of the node u
     minimising w(u, v) + dist(v, target) over the visited neighbours and the target itself (lowest index on
-    ties): a shortest path whose intermediate nodes are all visited."""
+    ties): a shortest path whose intermediate nodes are all visited.
+
+    The walk u_k = next^k(cur) comes from pointer doubling over the next-hop table of every node
+    (`min_plus.iterates`: ceil(log2 N) gathers), not from N - 1 serial steps; hops[k] = u_(k+1) while u_k has not
+    reached the target. It is the same list as `shortest_path_serial` (the same argmin per node)."""
+    n = g.valid.shape[0]
+    target = jnp.asarray(target, jnp.int32)
+    t = jnp.clip(target, 0, n - 1)
+    reachable = (target >= 1) & jnp.isfinite(g.dist[g.cur, t])
+    walk = iterates(_next_hops(g, t), g.cur, n)                       # (N,) u_0 = cur, ..., u_(N-1)
+    hops = jnp.where(reachable & (walk[:-1] != t), walk[1:], NO_NODE)
+    return hops, (hops >= 0).sum().astype(jnp.int32)
+
+
+def shortest_path_serial(g: GraphMemory, target: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`shortest_path` by N - 1 serial steps of a scan (the benchmarks' baseline)."""
     n = g.valid.shape[0]
     target = jnp.asarray(target, jnp.int32)
     t = jnp.clip(target, 0, n - 1)

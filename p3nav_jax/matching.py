@@ -20,12 +20,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .min_plus import ceil_log2, iterates
+
 METHODS = ("closure", "dijkstra")
-
-
-def _ceil_log2(x: int) -> int:
-    """Smallest s >= 0 with 2**s >= x (x >= 1; 0 for x <= 1)."""
-    return max(x - 1, 0).bit_length()
 
 
 def _lex_relax(dist: jax.Array, hops: jax.Array, d: jax.Array, h: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -39,14 +36,9 @@ def _lex_relax(dist: jax.Array, hops: jax.Array, d: jax.Array, h: jax.Array) -> 
 
 def _path_rows(parent: jax.Array, last: jax.Array) -> jax.Array:
     """(n,) bool: `last` and its ancestors under `parent` (n,) int32, a forest whose roots are their own parents
-    and whose depths are < n. parent^t(last) for t = 0..n-1 by pointer doubling: ceil(log2 n) gathers, no loop."""
+    and whose depths are < n (pointer doubling, no loop)."""
     n = parent.shape[0]
-    t = jnp.arange(n)
-    node, jump = jnp.full((n,), last, jnp.int32), parent
-    for b in range(_ceil_log2(n)):
-        node = jnp.where((t >> b) & 1, jump[node], node)
-        jump = jump[jump]
-    return jnp.zeros((n,), bool).at[node].set(True)
+    return jnp.zeros((n,), bool).at[iterates(parent, last, n)].set(True)
 
 
 def _solve_wide_closure(cost: jax.Array) -> jax.Array:
@@ -84,7 +76,7 @@ def _solve_wide_closure(cost: jax.Array) -> jax.Array:
     big_hops = 1 << 20                                      # > any hop count; sums of two stay in int32
     rows = jnp.arange(n, dtype=jnp.int32)
     same = rows[:, None] == rows[None, :]
-    s = _ceil_log2(n - 1) if n > 1 else 0
+    s = ceil_log2(n - 1)
 
     def add_row(i, carry):
         col, free = carry                                  # (n,) column of rows < i; (m,) columns not yet taken

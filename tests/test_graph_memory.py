@@ -257,29 +257,65 @@ def test_target_ghost_becomes_visited(steppers):
 
 
 # ------------------------------------------------------------------------------------ shortest paths
+# Both all-pairs forms in one compiled program (N = 9: 3 squarings, exactly the 8 edges of the longest path).
+apsp_both = jax.jit(lambda w, via: (gm.all_pairs_shortest(w, via), gm.floyd_warshall(w, via)))
+
+
+def _apsp_input(w, valid):
+    """Undirected weights w (0 = no edge) -> graph_memory's form: inf = no edge, 0 / inf diagonal for occupied /
+    empty slots."""
+    inp = np.where(w > 0, w, np.inf)
+    np.fill_diagonal(inp, np.where(valid, 0.0, np.inf))
+    return jnp.asarray(inp, jnp.float32)
+
+
 @settings(max_examples=20)
 @given(seed=st.integers(0, 2 ** 31 - 1))
-def test_floyd_warshall_matches_scipy(seed):
+def test_all_pairs_shortest_matches_scipy(seed):
     rng = np.random.default_rng(seed)
     n = 9
+    valid = rng.random(n) < 0.8                              # empty slots: no edges, inf even to themselves
     w = np.where(rng.random((n, n)) < 0.3, rng.uniform(0.1, 5.0, (n, n)), 0.0)
-    w = np.triu(w, 1)
+    w = np.triu(w, 1) * valid[:, None] * valid[None, :]
     w = w + w.T
-    inp = np.where(w > 0, w, np.inf)
-    np.fill_diagonal(inp, 0.0)
-    fw = jax.jit(gm.floyd_warshall)
-    got = np.asarray(fw(jnp.asarray(inp, jnp.float32)))
-    np.testing.assert_allclose(got, sp_shortest_path(w, directed=False), rtol=1e-5)
-    via = rng.random(n) < 0.5
-    got = np.asarray(fw(jnp.asarray(inp, jnp.float32), jnp.asarray(via)))
-    np.testing.assert_allclose(got, restricted_apsp(w, via), rtol=1e-5)
+    for via in (np.ones(n, bool), rng.random(n) < 0.5):
+        want = restricted_apsp(w, via)
+        want[~valid, ~valid] = np.inf
+        new, old = apsp_both(_apsp_input(w, valid), jnp.asarray(via))
+        np.testing.assert_allclose(np.asarray(new), want, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(old), want, rtol=1e-5)
+
+
+def test_all_pairs_shortest_longest_path():
+    """A chain 0-1-...-8 (every node a way point): its end-to-end path has N - 1 = 8 edges, the 2^3 walk bound of
+    3 squarings; one squaring fewer would leave d[0, 8] = inf."""
+    n = 9
+    w = np.zeros((n, n))
+    w[np.arange(n - 1), np.arange(1, n)] = np.arange(1, n)
+    w = w + w.T
+    new, _ = apsp_both(_apsp_input(w, np.ones(n, bool)), jnp.ones(n, bool))
+    np.testing.assert_allclose(np.asarray(new), sp_shortest_path(w, directed=False), rtol=1e-6)
+    assert float(new[0, n - 1]) == sum(range(1, n))
+
+
+def test_distances_and_paths_have_no_serial_loop():
+    g = gm.graph_init(N_NODES, E)
+    for fn in (lambda g: gm.update_distances(g).dist, lambda g: gm.shortest_path(g, jnp.int32(1))):
+        text = str(jax.make_jaxpr(fn)(g))
+        assert "while[" not in text and "scan[" not in text
+
+
+@jax.jit
+def paths_to_all(g):
+    """Hop lists from the current node to every slot, by doubling and by the serial scan: ((N, N-1), (N,)) each."""
+    targets = jnp.arange(N_NODES, dtype=jnp.int32)
+    return (jax.vmap(gm.shortest_path, (None, 0))(g, targets), jax.vmap(gm.shortest_path_serial, (None, 0))(g, targets))
 
 
 @settings(max_examples=10)
 @given(seed=st.integers(0, 2 ** 31 - 1))
 def test_hop_lists_follow_shortest_paths(steppers, seed):
     cfg, step = steppers["replace"]
-    path_fn = jax.jit(gm.shortest_path)
     rng = np.random.default_rng(seed)
     g = gm.graph_init(N_NODES, E)
     for k in range(4):      # a walk that visits ghosts, so paths have several hops
@@ -295,9 +331,12 @@ def test_hop_lists_follow_shortest_paths(steppers, seed):
     ref = route_lengths(pos, {frozenset(e) for e in zip(*np.nonzero(adj))}, visited)
     assume(visited.sum() >= 3)                                 # routes with intermediate nodes exist
     cur = int(g.cur)
+    (hops_all, n_all), serial = paths_to_all(g)
+    # The doubling walk is the serial scan's walk, hop for hop (the same argmin per node).
+    np.testing.assert_array_equal(np.asarray(hops_all), np.asarray(serial[0]))
+    np.testing.assert_array_equal(np.asarray(n_all), np.asarray(serial[1]))
     for t in range(N_NODES):
-        hops, n = path_fn(g, jnp.int32(t))
-        hops, n = np.asarray(hops), int(n)
+        hops, n = np.asarray(hops_all[t]), int(n_all[t])
         assert (hops[n:] == -1).all() and (hops[:n] >= 1).all()
         if t == 0 or t == cur or not np.isfinite(ref[cur, t]) or not bool(g.valid[t]):
             assert n == 0
@@ -307,3 +346,20 @@ def test_hop_lists_follow_shortest_paths(steppers, seed):
         assert all(adj[a, b] for a, b in zip(route[:-1], route[1:]))
         length = sum(np.linalg.norm(pos[a] - pos[b]) for a, b in zip(route[:-1], route[1:]))
         np.testing.assert_allclose(length, ref[cur, t], rtol=1e-4)
+
+
+def test_hop_list_ties_go_to_the_lower_index():
+    """Two routes of equal length 2 from node 1 at (0, 0) to the ghost 4 at (1, 1), via visited 2 and 3: the first
+    hop is the lower index, 2, whichever of the two lies on which side."""
+    for p2, p3 in (([1.0, 0.0], [0.0, 1.0]), ([0.0, 1.0], [1.0, 0.0])):
+        pos = jnp.zeros((N_NODES, 2)).at[1:5].set(jnp.array([[0.0, 0.0], p2, p3, [1.0, 1.0]]))
+        adj = np.zeros((N_NODES, N_NODES), bool)
+        for a, b in ((1, 2), (1, 3), (2, 4), (3, 4)):
+            adj[a, b] = adj[b, a] = True
+        idx = jnp.arange(N_NODES)
+        g = gm.graph_init(N_NODES, E)._replace(pos=pos, valid=idx <= 4, visited=(idx >= 1) & (idx <= 3),
+                                               adj=jnp.asarray(adj), cur=jnp.int32(1))
+        g = jax.jit(gm.update_distances)(g)
+        assert float(g.dist[1, 4]) == 2.0
+        (hops, n), _ = paths_to_all(g)
+        assert int(n[4]) == 2 and list(np.asarray(hops[4, :2])) == [2, 4]
