@@ -108,7 +108,13 @@ def _solve_wide_closure(cost: jax.Array) -> jax.Array:
 
 
 def _solve_wide_dijkstra(cost: jax.Array) -> jax.Array:
-    """Column of each row for an (n, m) cost with n <= m: (n,) int32.
+    """Column of each row for an (n, m) cost with n <= m: (n,) int32 (`_dijkstra_wide`)."""
+    return _dijkstra_wide(cost)[0]
+
+
+def _dijkstra_wide(cost: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Column of each row for an (n, m) cost with n <= m: (n,) int32, and the iterations of the Dijkstra and
+    augmentation loops for each entering row (n, 2) int32.
 
     Rows enter one at a time; each entry runs Dijkstra over reduced costs c - u - v from the new row
     and augments along the shortest path found (1-based indices, column 0 a virtual start).
@@ -119,7 +125,7 @@ def _solve_wide_dijkstra(cost: jax.Array) -> jax.Array:
     a = jnp.zeros((n + 1, m + 1), dtype).at[1:, 1:].set(cost)
 
     def add_row(i, carry):
-        u, v, p, way = carry
+        u, v, p, way, steps = carry
         p = p.at[0].set(i)
 
         def dijkstra_cond(st):
@@ -145,22 +151,22 @@ def _solve_wide_dijkstra(cost: jax.Array) -> jax.Array:
             return j1, minv, used, u_, v_, way_, p_, it + 1
 
         init = (jnp.int32(0), jnp.full((m + 1,), inf), jnp.zeros((m + 1,), bool), u, v, way, p, jnp.int32(0))
-        j0, _, _, u, v, way, p, _ = lax.while_loop(dijkstra_cond, dijkstra_step, init)
+        j0, _, _, u, v, way, p, it = lax.while_loop(dijkstra_cond, dijkstra_step, init)
 
         def augment_step(st):
-            j0_, p_ = st
+            j0_, p_, k = st
             j1 = way[j0_]
-            return j1, p_.at[j0_].set(p_[j1])
+            return j1, p_.at[j0_].set(p_[j1]), k + 1
 
-        _, p = lax.while_loop(lambda st: st[0] != 0, augment_step, (j0, p))
-        return u, v, p, way
+        _, p, k = lax.while_loop(lambda st: st[0] != 0, augment_step, (j0, p, jnp.int32(0)))
+        return u, v, p, way, steps.at[i - 1].set(jnp.stack([it, k]))
 
     carry = (jnp.zeros((n + 1,), dtype), jnp.zeros((m + 1,), dtype), jnp.zeros((m + 1,), jnp.int32),
-             jnp.zeros((m + 1,), jnp.int32))
-    _, _, p, _ = lax.fori_loop(1, n + 1, add_row, carry)
+             jnp.zeros((m + 1,), jnp.int32), jnp.zeros((n, 2), jnp.int32))
+    _, _, p, _, steps = lax.fori_loop(1, n + 1, add_row, carry)
     # p[j] = row (1-based) owning column j; free columns write into the discarded slot 0.
     col_of_row = jnp.zeros((n + 1,), jnp.int32).at[p].set(jnp.arange(m + 1, dtype=jnp.int32))
-    return col_of_row[1:] - 1
+    return col_of_row[1:] - 1, steps
 
 
 def _check_method(method: str) -> None:
@@ -189,12 +195,17 @@ def linear_sum_assignment(cost: jax.Array, method: str = "closure") -> tuple[jax
         return jnp.zeros((0,), jnp.int32), jnp.zeros((0,), jnp.int32)
     solve = _solve_wide_closure if method == "closure" else _solve_wide_dijkstra
     if n <= m:
-        cols = solve(cost - cost.min(1, keepdims=True))
-        return jnp.arange(n, dtype=jnp.int32), cols
+        return jnp.arange(n, dtype=jnp.int32), solve(_wide(cost))
     # Tall problem: solve the transpose (columns become rows), then order the pairs by original row.
-    rows = solve((cost - cost.min(0, keepdims=True)).T)
+    rows = solve(_wide(cost))
     order = jnp.argsort(rows)
     return rows[order], jnp.arange(m, dtype=jnp.int32)[order]
+
+
+def _wide(cost: jax.Array) -> jax.Array:
+    """The (min, max)-shaped problem the solvers take: the cost or its transpose, less its row minima."""
+    wide = cost if cost.shape[0] <= cost.shape[1] else cost.T
+    return wide - wide.min(1, keepdims=True)
 
 
 def _check_masks(cost: jax.Array, row_mask: jax.Array, col_mask: jax.Array) -> None:
@@ -266,6 +277,15 @@ def masked_assignment_batched(cost: jax.Array, row_mask: jax.Array, col_mask: ja
                          f"{jnp.shape(col_mask)}")
     solve = lambda c, r, k: masked_assignment(c, r, k, method)
     return jax.vmap(solve)(cost, jnp.asarray(row_mask, bool), jnp.asarray(col_mask, bool))
+
+
+def dijkstra_iterations(cost: jax.Array, row_mask: jax.Array, col_mask: jax.Array) -> jax.Array:
+    """(min(n, m), 2) int32: the iterations of the Dijkstra and augmentation while loops of each entering row in
+    `masked_assignment(cost, row_mask, col_mask, method="dijkstra")` (how many loop steps, each a host round trip
+    on a GPU, the data made it take; for benchmarks)."""
+    cost = jnp.asarray(cost)
+    _check_masks(cost, row_mask, col_mask)
+    return _dijkstra_wide(_wide(lax.stop_gradient(padded_cost(cost, row_mask, col_mask))))[1]
 
 
 # The task brief's name for the padded helper.
