@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -38,15 +37,10 @@ MATCHING_VARIANTS = ("dijkstra/scan", "closure/scan", "closure/batched", "dijkst
 
 def _measure(name: str, fn, args: tuple, repeats: int) -> tuple[dict, object]:
     """Compile `fn` at `args` (timed apart), count its kernels, time `repeats` calls -> (row, output)."""
+    from .bench import _timed
     from .compile_timing import compile_timed
     compiled, times = compile_timed(jax.jit(fn), args)
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = jax.block_until_ready(compiled(*args))
-    call = (time.perf_counter() - t0) / max(repeats, 1)
+    first, call, out = _timed(compiled, *args, repeats=max(repeats, 1))
     row = {"name": name, "compile_s": times["compile_s"], "xla_compile_s": times["xla_compile_s"],
            "first_call_s": first, "call_s": call, **hlo_kernel_counts(compiled.as_text())}
     print(json.dumps(row), flush=True)
@@ -213,7 +207,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=None, help="matching: episodes (default train.pretrain_batch)")
     ap.add_argument("--poses", type=int, default=None, help="matching: poses per episode (train.pretrain_max_steps)")
     ap.add_argument("--graphs", type=int, default=None, help="graph: graphs in the batch (train.pretrain_batch)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls after the first (at least 1)")
     ap.add_argument("--what", default="matching,graph", help="comma-separated parts: matching, graph")
     ap.add_argument("--matching-variants", default=",".join(MATCHING_VARIANTS),
                     help=f"comma-separated, the first is the baseline; from {', '.join(MATCHING_VARIANTS)}")
@@ -228,7 +222,7 @@ def main(argv=None) -> dict:
                          f"got {args.matching_variants!r}")
     for name in ("batch", "poses", "graphs", "repeats"):
         v = getattr(args, name)
-        if v is not None and v < (0 if name == "repeats" else 1):
+        if v is not None and v < 1:
             raise ValueError(f"--{name}: expected a positive integer, got {v}")
     cfg = get_config(args.config, args.set)
     batch = args.batch or cfg.train.pretrain_batch
