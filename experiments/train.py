@@ -4,7 +4,7 @@ One run = build (or find) the data, pretrain, fine-tune, evaluate (`make train` 
 end). The steps are `experiments.make_train`'s compiled programs; this file is the host loop around them:
 
 - run directory (default runs/NAME): config.json (the full config), run.json (code version from git, command,
-  devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.npz (atomic, the last
+  devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.safetensors (atomic, the last
   `train.keep_checkpoints` kept), pretrained/ (the last pretraining checkpoint), loss_curves.png,
   summary.json (timings: iterations/s and agent planning steps/s per phase; a resumed run's also keeps the
   earlier processes' under 'earlier') and eval.md;

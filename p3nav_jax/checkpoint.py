@@ -1,18 +1,23 @@
-"""Atomic, single-file checkpoints of parameter and optimiser pytrees.
+"""Atomic, single-file, portable checkpoints of parameter and optimiser pytrees.
 
-One checkpoint is one file `ckpt_{step:08d}.npz` (an uncompressed NumPy zip archive):
-- `a{i}` entries hold the raw bits of every array leaf (viewed as unsigned integers of the same width, so
-  float32, bfloat16, int32, uint32, bool and NaN payloads come back bit-exactly, and no pickle is needed);
-- `__meta__` holds UTF-8 JSON: format version, step, the config dict, and for each stored tree
-  ('params', 'opt_state', 'extra') a skeleton of its nested dicts / lists / tuples whose leaves are array
-  references (with dtype, shape and key path) or plain JSON values.
+One checkpoint is one file `ckpt_{step:08d}.safetensors` in the safetensors format (an 8-byte header length,
+a JSON header, the raw tensor bytes), so any safetensors reader opens it without this package:
+- every array leaf is one tensor named by its dotted key path under its tree: `params.encoder.l0.w`,
+  `opt_state.mu.planner.gate`, `extra.key` (list / tuple items by their index), dtype and shape as stored;
+- the header's `__metadata__` (string -> string) holds `format`, `version`, `step`, `config` (JSON), `trees`
+  (JSON skeletons of 'params', 'opt_state' and 'extra': nested dicts / lists / tuples whose leaves are tensor
+  names, with the PRNG implementation of typed keys, or plain JSON values) and `sha256` of the tensor bytes.
 Typed PRNG keys (`jax.random.key`) are stored as their key data and re-wrapped on load; legacy uint32 keys
-are ordinary arrays. The zip CRCs catch corrupted bytes, so a damaged file fails loudly.
+are ordinary arrays. The checksum catches corrupted bytes (safetensors itself has none), so a damaged file
+fails loudly; `latest_intact_checkpoint` then falls back to the newest intact one with a warning.
 
-Writes are atomic: the archive goes to a hidden temporary file in the same directory, is flushed and
-fsynced, renamed over the final name with `os.replace`, and the directory is fsynced. A crash at any point
-leaves either the old set of checkpoints or the old set plus the complete new one; `latest_checkpoint`
-only considers final names, never temporary files.
+Checkpoints of the previous format (`ckpt_*.npz`, raw bits in an uncompressed NumPy zip, version 1) are still
+read; new ones are always safetensors.
+
+Writes are atomic: the file goes to a hidden temporary file in the same directory, is flushed and fsynced,
+renamed over the final name with `os.replace`, and the directory is fsynced. A crash at any point leaves
+either the old set of checkpoints or the old set plus the complete new one; `latest_checkpoint` only
+considers final names, never temporary files.
 
 Host-side I/O only (not jittable). Loaded leaves are NumPy arrays (typed PRNG keys: JAX key arrays);
 `jax.jit` or `jax.device_put` moves them to the device.
@@ -20,10 +25,13 @@ Host-side I/O only (not jittable). Loaded leaves are NumPy arrays (typed PRNG ke
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
+import struct
 import tempfile
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any, Iterable
@@ -33,13 +41,13 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["CheckpointError", "save_checkpoint", "latest_checkpoint", "list_checkpoints", "load_checkpoint",
-           "config_differences"]
+           "config_differences", "latest_intact_checkpoint"]
 
 FORMAT = "p3nav-jax-checkpoint"
-VERSION = 1
-_FINAL = re.compile(r"ckpt_(\d+)\.npz")
+VERSION = 2                     # safetensors; version 1 is the .npz format (read only)
+_NPZ_VERSION = 1
+_FINAL = re.compile(r"ckpt_(\d+)\.(safetensors|npz)")
 _TMP_PREFIX = ".tmp-ckpt_"
-_UINT = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
 _TREES = ("params", "opt_state", "extra")
 
 
@@ -52,9 +60,16 @@ def _is_key_array(x) -> bool:
     return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
+# safetensors dtype codes of the dtypes a checkpoint may hold (numpy / ml_dtypes names)
+_ST_DTYPES = {"float64": "F64", "float32": "F32", "float16": "F16", "bfloat16": "BF16", "int64": "I64",
+              "int32": "I32", "int16": "I16", "int8": "I8", "uint64": "U64", "uint32": "U32", "uint16": "U16",
+              "uint8": "U8", "bool": "BOOL", "float8_e4m3fn": "F8_E4M3", "float8_e5m2": "F8_E5M2"}
+_NP_DTYPES = {v: k for k, v in _ST_DTYPES.items()}
+
+
 def _storable(dtype: np.dtype) -> bool:
-    """Plain numeric / bool dtypes and the ml_dtypes ones (bfloat16, ...) whose name maps back to them."""
-    if dtype.itemsize not in _UINT or dtype.fields is not None or dtype.kind not in "biufcV":
+    """The dtypes safetensors names (plain numeric, bool, bfloat16, float8) whose name maps back to them."""
+    if dtype.name not in _ST_DTYPES or dtype.fields is not None:
         return False
     try:
         return jnp.dtype(dtype.name) == dtype
@@ -63,12 +78,13 @@ def _storable(dtype: np.dtype) -> bool:
 
 
 def _encode(tree, tree_name: str, arrays: dict, path: tuple = ()):
-    """JSON skeleton of `tree`; array leaves are appended to `arrays` as raw-bit NumPy arrays."""
+    """JSON skeleton of `tree`; array leaves go to `arrays` under their dotted name `tree_name.key.path`."""
+    where = ".".join(map(str, path)) or "<root>"
     if isinstance(tree, dict):
         for k in tree:
-            if not isinstance(k, str):
-                raise ValueError(f"checkpoint: {tree_name} key {k!r} at {'.'.join(map(str, path)) or '<root>'} "
-                                 f"must be a string")
+            if not isinstance(k, str) or "." in k or not k:
+                raise ValueError(f"checkpoint: {tree_name} key {k!r} at {where} must be a non-empty string "
+                                 f"without '.'")
         return {"dict": {k: _encode(v, tree_name, arrays, path + (k,)) for k, v in tree.items()}}
     if isinstance(tree, (list, tuple)) and not hasattr(tree, "_fields"):
         kind = "list" if isinstance(tree, list) else "tuple"
@@ -76,34 +92,32 @@ def _encode(tree, tree_name: str, arrays: dict, path: tuple = ()):
     if tree is None or isinstance(tree, (bool, int, float, str)):
         return {"value": tree}
     if isinstance(tree, (jax.Array, np.ndarray, np.generic)):
-        entry = {"path": list(path)}
+        entry = {}
         if _is_key_array(tree):
             entry["prng_impl"] = str(jax.random.key_impl(tree))
             tree = jax.random.key_data(tree)
         host = np.asarray(jax.device_get(tree))
         if not _storable(host.dtype):
-            raise ValueError(f"checkpoint: {tree_name} leaf {'.'.join(map(str, path))} has unsupported dtype "
-                             f"{host.dtype}")
-        name = f"a{len(arrays)}"
-        arrays[name] = np.ascontiguousarray(host).view(_UINT[host.dtype.itemsize])
-        entry.update(array=name, dtype=host.dtype.name, shape=list(host.shape))
+            raise ValueError(f"checkpoint: {tree_name} leaf {where} has unsupported dtype {host.dtype}")
+        name = ".".join((tree_name,) + tuple(map(str, path)))
+        arrays[name] = host.copy(order="C")        # (not ascontiguousarray: it makes 0-d arrays 1-d)
+        entry["tensor"] = name
         return entry
-    raise ValueError(f"checkpoint: {tree_name} leaf {'.'.join(map(str, path)) or '<root>'} of type "
+    raise ValueError(f"checkpoint: {tree_name} leaf {where} of type "
                      f"{type(tree).__name__} is not an array, dict, list, tuple, None or JSON scalar")
 
 
-def _decode(skel, archive, where: str):
+def _decode(skel, tensor):
+    """The tree of a skeleton; tensor(entry) -> the NumPy array of an array leaf's entry."""
     if "dict" in skel:
-        return {k: _decode(v, archive, where) for k, v in skel["dict"].items()}
+        return {k: _decode(v, tensor) for k, v in skel["dict"].items()}
     if "list" in skel:
-        return [_decode(v, archive, where) for v in skel["list"]]
+        return [_decode(v, tensor) for v in skel["list"]]
     if "tuple" in skel:
-        return tuple(_decode(v, archive, where) for v in skel["tuple"])
+        return tuple(_decode(v, tensor) for v in skel["tuple"])
     if "value" in skel:
         return skel["value"]
-    bits = archive[skel["array"]]
-    dtype = jnp.dtype(skel["dtype"])
-    value = bits.view(dtype).reshape(skel["shape"])
+    value = tensor(skel)
     if "prng_impl" in skel:
         return jax.random.wrap_key_data(value, impl=skel["prng_impl"])
     return value
@@ -135,12 +149,13 @@ def list_checkpoints(directory) -> list[tuple[int, str]]:
     directory = Path(directory)
     if not directory.is_dir():
         return []
-    found = []
+    by_step: dict[int, tuple[bool, str]] = {}
     for entry in directory.iterdir():
         m = _FINAL.fullmatch(entry.name)
         if m and entry.is_file():
-            found.append((int(m.group(1)), str(entry)))
-    return sorted(found)
+            new = (m.group(2) == "safetensors", str(entry))     # a step in both formats: the safetensors one
+            by_step[int(m.group(1))] = max(by_step.get(int(m.group(1)), new), new)
+    return [(step, path) for step, (_, path) in sorted(by_step.items())]
 
 
 def latest_checkpoint(directory) -> str | None:
@@ -151,12 +166,13 @@ def latest_checkpoint(directory) -> str | None:
 
 def save_checkpoint(directory, step: int, params, opt_state, config_dict, *, keep: int | None = 3,
                     extra=None) -> str:
-    """Write `ckpt_{step:08d}.npz` atomically into `directory` and return its path.
+    """Write `ckpt_{step:08d}.safetensors` atomically into `directory` and return its path.
 
-    params, opt_state, extra: pytrees of nested dicts (string keys), lists, tuples and array / JSON-scalar
-    leaves (`extra` e.g. data-loader position or a PRNG key). config_dict: nested dict (or config
+    params, opt_state, extra: pytrees of nested dicts (string keys without '.'), lists, tuples and array /
+    JSON-scalar leaves (`extra` e.g. data-loader position or a PRNG key). config_dict: nested dict (or config
     dataclass), stored as JSON. keep: complete checkpoints retained afterwards (highest steps win; the
     one just written is never deleted); None keeps all."""
+    from safetensors.numpy import save as st_save
     if keep is not None and keep < 1:
         raise ValueError(f"save_checkpoint: keep must be >= 1 or None, got {keep}")
     step = int(step)
@@ -167,15 +183,16 @@ def save_checkpoint(directory, step: int, params, opt_state, config_dict, *, kee
 
     arrays: dict[str, np.ndarray] = {}
     trees = {name: _encode(tree, name, arrays) for name, tree in zip(_TREES, (params, opt_state, extra))}
-    meta = {"format": FORMAT, "version": VERSION, "step": step, "config": _plain_config(config_dict),
-            "trees": trees}
-    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode("utf-8"), np.uint8)
+    meta = {"format": FORMAT, "version": str(VERSION), "step": str(step),
+            "config": json.dumps(_plain_config(config_dict)), "trees": json.dumps(trees)}
+    meta["sha256"] = _digest(arrays, meta)
+    blob = st_save(arrays, metadata=meta)
 
-    final = directory / f"ckpt_{step:08d}.npz"
-    fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + f"{step:08d}.", suffix=".npz.partial", dir=directory)
+    final = directory / f"ckpt_{step:08d}.safetensors"
+    fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + f"{step:08d}.", suffix=".safetensors.partial", dir=directory)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+            f.write(blob)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; checkpoints are meant to be shared
@@ -246,21 +263,16 @@ def load_checkpoint(path, expected_config=None, *, compare: Iterable[str] | None
     if path.is_dir():
         latest = latest_checkpoint(path)
         if latest is None:
-            raise FileNotFoundError(f"no checkpoint (ckpt_<step>.npz) in directory {str(path)!r}")
+            raise FileNotFoundError(f"no checkpoint (ckpt_<step>.safetensors) in directory {str(path)!r}")
         path = Path(latest)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file {str(path)!r} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as archive:
-            meta = json.loads(bytes(archive["__meta__"]).decode("utf-8"))
-            if meta.get("format") != FORMAT:
-                raise CheckpointError(f"not a {FORMAT} file (format={meta.get('format')!r})")
-            if meta.get("version") != VERSION:
-                raise CheckpointError(f"unsupported checkpoint version {meta.get('version')!r} (reader: {VERSION})")
-            trees = {name: _decode(meta["trees"][name], archive, name) for name in _TREES}
+        meta, trees = _read_npz(path) if path.suffix == ".npz" else _read_safetensors(path)
     except CheckpointError as e:
         raise CheckpointError(f"checkpoint {str(path)!r}: {e}") from None
-    except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError, TypeError, UnicodeDecodeError) as e:
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError, TypeError, UnicodeDecodeError,
+            struct.error) as e:
         raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt ({type(e).__name__}: {e})") from e
 
     if expected_config is not None:
@@ -268,5 +280,84 @@ def load_checkpoint(path, expected_config=None, *, compare: Iterable[str] | None
         if diffs:
             raise CheckpointError(f"checkpoint {str(path)!r} was written with a different config "
                                   f"({len(diffs)} field(s) differ):\n  " + "\n  ".join(diffs))
-    return {"step": meta["step"], "params": trees["params"], "opt_state": trees["opt_state"],
+    return {"step": int(meta["step"]), "params": trees["params"], "opt_state": trees["opt_state"],
             "config": meta["config"], "extra": trees["extra"], "path": str(path)}
+
+
+def _digest(arrays: dict, meta: dict) -> str:
+    """sha256 over the metadata fields (but the digest) and the tensors in name order (name, dtype, shape and
+    bytes of each)."""
+    h = hashlib.sha256(json.dumps({k: v for k, v in meta.items() if k != "sha256"}, sort_keys=True).encode())
+    for name in sorted(arrays):
+        a = arrays[name]
+        h.update(f"{name}|{a.dtype.name}|{list(a.shape)}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _read_safetensors(path: Path) -> tuple[dict, dict]:
+    """(meta with config decoded, trees) of a safetensors checkpoint; the header is parsed here (the
+    safetensors package's NumPy reader has no bfloat16), every tensor checked against the header and the
+    checksum."""
+    data = path.read_bytes()
+    if len(data) < 8:
+        raise CheckpointError(f"truncated ({len(data)} bytes)")
+    n = struct.unpack("<Q", data[:8])[0]
+    if n > len(data) - 8:
+        raise CheckpointError(f"truncated (header of {n} bytes, file of {len(data)})")
+    header = json.loads(data[8:8 + n].decode("utf-8"))
+    meta = header.pop("__metadata__", None) or {}
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"not a {FORMAT} file (format={meta.get('format')!r})")
+    if meta.get("version") != str(VERSION):
+        raise CheckpointError(f"unsupported checkpoint version {meta.get('version')!r} (reader: {VERSION})")
+    body = memoryview(data)[8 + n:]
+    arrays = {}
+    for name, info in header.items():
+        dtype = jnp.dtype(_NP_DTYPES[info["dtype"]])
+        lo, hi = info["data_offsets"]
+        count = int(np.prod(info["shape"], dtype=np.int64))
+        if not 0 <= lo <= hi <= len(body) or hi - lo != count * dtype.itemsize:
+            raise CheckpointError(f"tensor {name!r}: data offsets {lo}..{hi} do not fit the file")
+        arrays[name] = np.frombuffer(body[lo:hi], dtype=dtype, count=count).reshape(info["shape"]).copy()
+    if _digest(arrays, meta) != meta.get("sha256"):
+        raise CheckpointError("checksum mismatch: the file is corrupt")
+    skeletons = json.loads(meta["trees"])
+
+    def tensor(entry):
+        if entry["tensor"] not in arrays:
+            raise CheckpointError(f"tensor {entry['tensor']!r} named in the metadata is missing")
+        return arrays[entry["tensor"]]
+    trees = {name: _decode(skeletons[name], tensor) for name in _TREES}
+    return {**meta, "config": json.loads(meta["config"])}, trees
+
+
+def _read_npz(path: Path) -> tuple[dict, dict]:
+    """(meta, trees) of a checkpoint in the version-1 .npz format (raw bits per leaf, zip CRCs)."""
+    with np.load(path, allow_pickle=False) as archive:
+        meta = json.loads(bytes(archive["__meta__"]).decode("utf-8"))
+        if meta.get("format") != FORMAT:
+            raise CheckpointError(f"not a {FORMAT} file (format={meta.get('format')!r})")
+        if meta.get("version") != _NPZ_VERSION:
+            raise CheckpointError(f"unsupported .npz checkpoint version {meta.get('version')!r} "
+                                  f"(reader: {_NPZ_VERSION})")
+
+        def tensor(entry):
+            return archive[entry["array"]].view(jnp.dtype(entry["dtype"])).reshape(entry["shape"])
+        trees = {name: _decode(meta["trees"][name], tensor) for name in _TREES}
+    return meta, trees
+
+
+def latest_intact_checkpoint(directory, warn=None) -> str | None:
+    """Path of the newest checkpoint in `directory` that reads back intact, or None when none does. Each
+    newer one that is corrupt is reported through warn(message) (default: warnings.warn) and skipped, so a
+    file damaged by a crash or a full disk does not block resuming from the one before it."""
+    warn = warn or (lambda msg: warnings.warn(msg, stacklevel=2))
+    for _, path in reversed(list_checkpoints(directory)):
+        try:
+            load_checkpoint(path)
+        except CheckpointError as e:
+            warn(f"warning: skipping a damaged checkpoint: {e}")
+            continue
+        return path
+    return None

@@ -439,7 +439,7 @@ def test_visualize_writes_png_and_mp4(root, prep, params, tmp_path):
     _, recs = EV.evaluate_split(CFG, params, SPLIT, "r2r", policy="model", record=True, prepared=prep,
                                 episode_ids=[ep.episode_id])
     assert n == recs[0]["planning_steps"]
-    assert ckpt.endswith("ckpt_00000007.npz")
+    assert ckpt.endswith("ckpt_00000007.safetensors")
 
 
 def test_trainer_evaluation_draws_pictures_through_the_same_program(runs, root, prep, params, tmp_path,

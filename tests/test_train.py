@@ -116,7 +116,7 @@ def _flat(tree, prefix=()):
 
 def _ckpt(run: Path, step: int) -> dict:
     from p3nav_jax.checkpoint import load_checkpoint
-    return load_checkpoint(run / "checkpoints" / f"ckpt_{step:08d}.npz")
+    return load_checkpoint(run / "checkpoints" / f"ckpt_{step:08d}.safetensors")
 
 
 def _records(run: Path) -> dict[int, dict]:
@@ -143,7 +143,7 @@ def runs(tmp_path_factory):
     timings["ref"] = time.time() - t0
     dp_script = base / "dp2.py"
     dp_script.write_text(_DP2)
-    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "checkpoints" / "ckpt_00000000.npz"),
+    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "checkpoints" / "ckpt_00000000.safetensors"),
                              str(base), *OVERRIDES], cwd=ROOT,
                             env=_env(cache, "--xla_force_host_platform_device_count=2"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -158,7 +158,7 @@ def runs(tmp_path_factory):
     t0 = time.time()
     p = subprocess.Popen(_cmd(killed), cwd=ROOT, env=_env(cache), stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
-    first = killed / "checkpoints" / "ckpt_00000001.npz"
+    first = killed / "checkpoints" / "ckpt_00000001.safetensors"
     while not first.is_file():
         assert p.poll() is None, "the run ended before its first checkpoint"
         assert time.time() - t0 < 900, "no checkpoint within 900 s"
@@ -213,8 +213,8 @@ def test_reference_run_completes_with_finite_losses(runs):
     assert img is not None and img.shape[0] > 100
     summary = json.loads((ref / "summary.json").read_text())
     assert summary["timings"]["pretrain"]["it_per_s"] > 0 and summary["timings"]["finetune"]["agent_steps_per_s"] > 0
-    assert (ref / "pretrained" / f"ckpt_{P_ITERS:08d}.npz").is_file()
-    steps = sorted(int(p.stem.split("_")[1]) for p in (ref / "checkpoints").glob("ckpt_*.npz"))
+    assert (ref / "pretrained" / f"ckpt_{P_ITERS:08d}.safetensors").is_file()
+    steps = sorted(int(p.stem.split("_")[1]) for p in (ref / "checkpoints").glob("ckpt_*.safetensors"))
     assert steps == list(range(P_ITERS + F_ITERS + 1))
 
 
@@ -275,7 +275,7 @@ def test_non_finite_loss_stops_naming_step_and_term(runs):
     assert f"non-finite loss at iteration {NAN_ITER} (pretrain)" in res.stderr and f"{NAN_TERM}=nan" in res.stderr
     from p3nav_jax.checkpoint import latest_checkpoint
     last = latest_checkpoint(runs["killed"] / "checkpoints")
-    assert last.endswith(f"ckpt_{NAN_ITER:08d}.npz") and last in res.stderr
+    assert last.endswith(f"ckpt_{NAN_ITER:08d}.safetensors") and last in res.stderr
     params = _flat(_ckpt(runs["killed"], NAN_ITER)["params"])
     assert all(np.isfinite(v).all() for v in params.values() if v.dtype.kind == "f")
 

@@ -12,12 +12,13 @@ from typing import Callable
 from envs_mjx.config import AgentConfig, DataConfig, EnvConfig, RenderConfig, SceneConfig
 from p3nav_jax.config import ModelConfig, OptimConfig
 
+from .checks import check_config
 from .overrides import ConfigError, apply_overrides, from_dict, to_dict, valid_keys
 from .train_config import TrainConfig
 from .eval_config import EvalConfig
 
 __all__ = ["Config", "ConfigError", "get_config", "register", "list_configs", "apply_overrides", "to_dict",
-           "from_dict", "valid_keys", "derive", "add_config_arguments"]
+           "from_dict", "valid_keys", "derive", "add_config_arguments", "check_config"]
 
 
 @dataclass(frozen=True)
@@ -50,10 +51,12 @@ def list_configs() -> list[str]:
 
 
 def get_config(name: str, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """The preset `name` with `--set`-style overrides applied."""
+    """The preset `name` with `--set`-style overrides applied, range-checked (`checks.check_config`)."""
     if name not in _REGISTRY:
         raise ConfigError(f"unknown config {name!r}; available presets: {', '.join(list_configs())}")
-    return apply_overrides(_REGISTRY[name](), overrides)
+    cfg = apply_overrides(_REGISTRY[name](), overrides)
+    check_config(cfg)
+    return cfg
 
 
 def add_config_arguments(parser, default: str | None = "tiny", what: str = "preset name (experiments.configs)"):
