@@ -35,11 +35,15 @@ from .episodes import FAMILIES, SPLITS, house_id
 from .scene_types import Room, Scene, SceneObject
 from .targets import HouseTables, house_tables, stack_tables
 
-__all__ = ["MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz", "write_house",
+__all__ = ["DatasetError", "MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz", "write_house",
            "load_house", "HouseRecord", "house_scene", "house_navgraph", "load_manifest", "episode_paths",
            "load_split", "load_tables", "episode_arrays", "hash_config", "seed_of"]
 
 MANIFEST = "manifest.json"
+
+
+class DatasetError(ValueError):
+    """A dataset folder that is missing, of other settings than asked for, or would be built empty."""
 
 
 def house_stem(seed: int) -> str:

@@ -1,12 +1,15 @@
 """Build the benchmark data: `python -m experiments.build_dataset --config NAME [--set key=value ...]`.
 
-Writes `data/NAME/` (layout: `envs_mjx.dataset`): houses with their navigation graphs, visibility and pose
+Writes `data/NAME/` (layout: `envs_mjx.dataset`; `dataset_dir` names the folder: NAME for a preset's own data
+settings, NAME-data-<hash of the settings> for any other settings, so a run with other settings never replaces
+another's dataset): houses with their navigation graphs, visibility and pose
 grids of map-semantics targets, the episodes of the three families (SynR2R-CE, SynRxR-CE, SynREVERIE) per
 split in the VLN-CE format, one picture per family, and a manifest with statistics.
 
 Atomic and resumable: everything is built in `data/.NAME.build-<hash>/` (per-file atomic writes, so an
 interrupted build resumes there, keeping finished houses and embedded texts) and renamed to `data/NAME`
-at the end. The hash covers the config sections that shape the data (env, data with its episode_seed, the model's BEV /
+at the end. A build that would leave a split of some family without episodes fails before anything is renamed
+into place. The hash covers the config sections that shape the data (env, data with its episode_seed, the model's BEV /
 waypoint / latent sizes and, for a random text encoder, its sizes) and the source files that generate it,
 so a rerun with the same config and code only prints the summary.
 
@@ -37,7 +40,9 @@ from envs_mjx import episodes as E
 from envs_mjx import episodes_io as eio
 from envs_mjx import instructions as I
 from envs_mjx import targets as T
-from experiments.configs import Config, add_config_arguments, get_config, to_dict
+from experiments.configs import Config, ConfigError, add_config_arguments, get_config, to_dict
+from experiments.user_errors import check_output_dir, cli_main
+from p3nav_jax.checkpoint import config_differences
 
 ROOT = Path(__file__).resolve().parent.parent
 SOURCES = [ROOT / "envs_mjx" / f for f in ("scenes.py", "navgraph.py", "export.py", "episodes.py", "instructions.py",
@@ -52,19 +57,51 @@ R2R_CE_VAL_UNSEEN = {"episodes": 1839, "geodesic_mean": 8.9, "geodesic_p10": 5.8
 
 
 # ------------------------------------------------------------------------------------- config hash
-def data_sections(cfg: Config) -> dict:
-    """The parts of the config that shape the data (the top-level training `seed` is not one of them)."""
-    m = cfg.model
-    model = {k: getattr(m, k) for k in ("bev_size", "bev_cell", "waypoint_upsample", "waypoint_sigma",
-                                        "map_latent_dim")}
-    if cfg.data.map_text_encoder == "random":
-        model.update({k: getattr(m, k) for k in ("text_hidden", "text_layers", "text_heads", "text_intermediate",
-                                                 "text_max_positions")})
-    return {"env": to_dict(cfg.env), "data": to_dict(cfg.data), "model": model}
+_MODEL_KEYS = ("bev_size", "bev_cell", "waypoint_upsample", "waypoint_sigma", "map_latent_dim")
+_TEXT_KEYS = ("text_hidden", "text_layers", "text_heads", "text_intermediate", "text_max_positions")
+# what a stored dataset must agree on with the config of a checkpoint evaluated on it (the environment's
+# physics and rendering may change between training and evaluation; houses, episodes and targets may not)
+CHECKPOINT_COMPARE = ("data", "env.scene", "env.agent.radius", "env.agent.height", "env.agent.camera_height",
+                      "env.agent.forward_step", "env.agent.turn_angle_deg", "model")
+
+
+def data_sections(cfg) -> dict:
+    """The parts of a config (a Config or its to_dict) that shape the data (the top-level training `seed` is not
+    one of them)."""
+    d = cfg if isinstance(cfg, dict) else to_dict(cfg)
+    m = d["model"]
+    keys = _MODEL_KEYS + (_TEXT_KEYS if d["data"]["map_text_encoder"] == "random" else ())
+    return {"env": d["env"], "data": d["data"], "model": {k: m[k] for k in keys}}
 
 
 def config_hash(cfg: Config) -> str:
     return ds.hash_config(data_sections(cfg), [p for p in SOURCES if p.is_file()])
+
+
+def settings_hash(cfg: Config) -> str:
+    """sha256 of the data-shaping settings alone (not of the generator's sources): the folder's name."""
+    return ds.hash_config(data_sections(cfg))
+
+
+def dataset_name(cfg: Config) -> str:
+    """NAME when cfg's data settings are those of the preset called NAME, else NAME-data-<settings hash>."""
+    from experiments.configs import list_configs
+    if cfg.name in list_configs() and data_sections(get_config(cfg.name)) == data_sections(cfg):
+        return cfg.name
+    return f"{cfg.name}-data-{settings_hash(cfg)[:10]}"
+
+
+def dataset_dir(cfg: Config, parent=None) -> Path:
+    """{parent or train.data_root}/{dataset_name(cfg)}."""
+    return Path(parent if parent is not None else cfg.train.data_root) / dataset_name(cfg)
+
+
+def dataset_differences(root, config: dict, compare=CHECKPOINT_COMPARE) -> list[str]:
+    """Fields (dotted, both values) where the dataset in `root` was built with other settings than `config` (a
+    to_dict config, e.g. a checkpoint's) under the `compare` prefixes; [] when they agree."""
+    stored = ds.load_manifest(root).get("config", {})
+    return [d.replace("checkpoint=", "dataset=", 1) for d in
+            config_differences(stored, data_sections(config), compare=compare)]
 
 
 # ----------------------------------------------------------------------------------- one house
@@ -258,6 +295,10 @@ def assemble_episodes(cfg: Config, work: Path, partition: dict[str, list[int]]) 
                     ep.trajectory_id = traj
                     gts[str(ep.episode_id)] = rec["gt"]
                     eps.append(ep)
+            if not eps:
+                raise ds.DatasetError(f"{fam} {split}: no episodes in its {len(houses)} house(s) "
+                                      f"(seeds {houses[:6]}{' ...' if len(houses) > 6 else ''}); raise the "
+                                      f"data.* counts or the houses of the split; nothing was published")
             per_split[split] = (eps, gts)
         vocab = eio.make_vocab(ep.instruction_text for eps, _ in per_split.values() for ep in eps)
         stats[fam] = {"vocab_size": vocab["num_vocab"], "splits": {}}
@@ -385,23 +426,31 @@ def _cpu_seconds() -> float:
 
 
 def build(cfg: Config, out_root="data", workers: int | None = None, force: bool = False,
-          progress: bool = True) -> Path:
-    """Build (or find up to date) data/NAME; returns its path. workers None: 1 process for up to 12 houses
-    (spawning workers that import jax and trimesh costs more than it saves), else min(2, CPU cores)."""
+          progress: bool = True, rebuild_stale: bool = True) -> Path:
+    """Build (or find up to date) data/NAME (`dataset_dir`); returns its path. workers None: 1 process for up to
+    12 houses (spawning workers that import jax and trimesh costs more than it saves), else min(2, CPU cores).
+    A folder of the same settings built by other generator sources is rebuilt when `rebuild_stale` (a resumed
+    run passes False: it keeps the data it trained on); a folder holding other settings is never replaced."""
     out_root = Path(out_root)
     if workers is None:
         n = cfg.data.train_houses + cfg.data.val_unseen_houses + cfg.data.test_unseen_houses
         workers = 1 if n <= 12 else min(2, os.cpu_count() or 1)
-    final = out_root / cfg.name
+    final = dataset_dir(cfg, out_root)
     h = config_hash(cfg)
-    if not force and (final / ds.MANIFEST).is_file():
+    if (final / ds.MANIFEST).is_file():
         m = ds.load_manifest(final)
-        if m.get("config_hash") == h:
+        diffs = dataset_differences(final, to_dict(cfg), compare=None)
+        if diffs:
+            raise ds.DatasetError(f"{final} holds a dataset of other settings, which is never replaced ("
+                                  + "; ".join(diffs[:5]) + (" ..." if len(diffs) > 5 else "")
+                                  + "): move it away or set train.data_root to another folder")
+        if not force and (m.get("config_hash") == h or not rebuild_stale):
             if progress:
-                print(f"{final}: up to date")
+                print(f"{final}: up to date" if m.get("config_hash") == h else
+                      f"{final}: built by other generator sources; kept (the data this run was trained on)")
                 print(summary_table(m))
             return final
-    work = out_root / f".{cfg.name}.build-{h[:16]}"
+    work = out_root / f".{final.name}.build-{h[:16]}"
     (work / "houses").mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     phases, cpu = {}, {"start": _cpu_seconds()}
@@ -435,7 +484,7 @@ def build(cfg: Config, out_root="data", workers: int | None = None, force: bool 
     if (work / "text_cache.npz").is_file():
         (work / "text_cache.npz").unlink()
     if final.exists():
-        old = out_root / f".{cfg.name}.old-{os.getpid()}"
+        old = out_root / f".{final.name}.old-{os.getpid()}"
         os.replace(final, old)
         os.replace(work, final)
         shutil.rmtree(old, ignore_errors=True)
@@ -455,9 +504,12 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="rebuild even if data/NAME is up to date")
     args = ap.parse_args(argv)
     cfg = get_config(args.config, args.set)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    check_output_dir(args.out)
     build(cfg, args.out, args.workers, args.force)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli_main(main))

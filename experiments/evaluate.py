@@ -20,6 +20,7 @@ import argparse
 import functools
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple
@@ -40,6 +41,7 @@ from . import eval_policies as EP
 from . import rollout as R
 from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
+from .user_errors import UserError, check_output_dir, cli_main
 
 __all__ = ["evaluate_split", "evaluate", "format_tables", "load_episodes", "data_root", "aggregate_family",
            "prepare", "Prepared", "split_sizes", "merge_sizes",
@@ -48,18 +50,34 @@ __all__ = ["evaluate_split", "evaluate", "format_tables", "load_episodes", "data
 
 # =============================================================================================== data
 def data_root(cfg, root=None, build: bool = True) -> Path:
-    """The dataset folder of cfg: `root` itself when it holds a manifest, else {root or train.data_root}/{name}.
-    An existing dataset is used as it is (evaluation must see the data the model was trained on, even when the
-    generator's sources changed since); a missing one is built by experiments.build_dataset when `build`."""
-    if root is not None and (Path(root) / ds.MANIFEST).is_file():
-        return Path(root)
-    parent = Path(root) if root is not None else Path(getattr(getattr(cfg, "train", None), "data_root", "data"))
-    final = parent / cfg.name
-    if (final / ds.MANIFEST).is_file() or not build:
-        ds.load_manifest(final)                   # FileNotFoundError with a hint when missing
+    """The dataset folder of cfg: `root` itself when it holds a manifest, else {root or train.data_root}/
+    {build_dataset.dataset_name(cfg)}. An existing dataset is used as it is (evaluation must see the data the model
+    was trained on, even when the generator's sources changed since); a missing one is built by
+    experiments.build_dataset when `build`, else FileNotFoundError. A `root` that does not exist is an error
+    whatever `build` says (a typo must not grow a dataset)."""
+    from .build_dataset import build as build_dataset, dataset_dir
+    if root is not None:
+        if not Path(root).is_dir():
+            raise FileNotFoundError(f"--data {root}: no such folder")
+        if (Path(root) / ds.MANIFEST).is_file():
+            return Path(root)
+    final = dataset_dir(cfg, root)
+    if (final / ds.MANIFEST).is_file():
         return final
-    from .build_dataset import build as build_dataset
-    return Path(build_dataset(cfg, out_root=parent, progress=True))
+    if not build:
+        where = f"{root} holds no manifest.json and no dataset {final.name}/" if root is not None else f"no {final}"
+        raise FileNotFoundError(f"dataset: {where} (build it with python -m experiments.build_dataset --config "
+                                f"{cfg.name} [the same --set], or pass --build-data)")
+    return Path(build_dataset(cfg, out_root=final.parent, progress=True))
+
+
+def check_dataset(root: Path, checkpoint_config: dict) -> None:
+    """DatasetError unless the dataset in `root` was built with the data settings of the checkpoint's config."""
+    from .build_dataset import dataset_differences
+    diffs = dataset_differences(root, checkpoint_config)
+    if diffs:
+        raise ds.DatasetError(f"dataset {root} was not built with the checkpoint's data settings ({len(diffs)} "
+                              f"field(s) differ): " + "; ".join(diffs[:5]) + (" ..." if len(diffs) > 5 else ""))
 
 
 class _Houses:
@@ -200,8 +218,15 @@ def load_params(cfg, checkpoint) -> tuple[Any, dict]:
     config must equal cfg.model (p3nav_jax.checkpoint raises naming every differing field)."""
     from p3nav_jax.checkpoint import load_checkpoint
     from .configs import to_dict
+    from p3nav_jax.checkpoint import latest_intact_checkpoint
+    if Path(checkpoint).is_dir():
+        found = latest_intact_checkpoint(checkpoint, warn=lambda m: print(m, file=sys.stderr))
+        if found is None:
+            raise FileNotFoundError(f"--checkpoint {checkpoint}: no intact checkpoint (ckpt_<step>.safetensors) in "
+                                    f"this folder")
+        checkpoint = found
     ck = load_checkpoint(checkpoint, expected_config=to_dict(cfg), compare=("model",))
-    return ck["params"], {"path": ck["path"], "step": ck["step"]}
+    return ck["params"], {"path": ck["path"], "step": ck["step"], "config": ck["config"]}
 
 
 # =============================================================================================== metrics
@@ -341,7 +366,8 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
         by_id = {e.episode_id: e for e in episodes}
         missing = [i for i in wanted if i not in by_id]
         if missing:
-            raise ValueError(f"{fam} {split}: no episode(s) {missing}")
+            raise UserError(f"{fam} {split}: no episode(s) {missing} (episode ids of the split: "
+                            f"{', '.join(list(by_id)[:5])}{' ...' if len(by_id) > 5 else ''})")
         episodes = [by_id[i] for i in wanted]
     if not episodes:
         raise ValueError(f"{fam} {split}: no episodes")
@@ -452,7 +478,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--family", default="all", help="r2r | rxr | reverie | all")
     ap.add_argument("--policy", default="model", help="model | random | forward | expert | baselines (the last three)"
                     " | all; comma-separated lists work too")
-    ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root)")
+    ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root); must exist")
+    ap.add_argument("--build-data", action="store_true", help="build the config's dataset when it is missing")
     ap.add_argument("--max-episodes", type=int, default=None, help="first N episodes per family (0 = all)")
     ap.add_argument("--out", default=None, help="output folder (default {eval.out_dir}/NAME/eval/SPLIT)")
     return ap
@@ -465,28 +492,56 @@ def _policies(text: str) -> list[str]:
         out += {"baselines": ["random", "forward", "expert"], "all": list(EP.POLICIES)}.get(p, [p])
     for p in out:
         if p not in EP.POLICY_ID:
-            raise SystemExit(f"--policy {p!r}: expected one of {', '.join(EP.POLICIES)}, baselines or all")
+            raise UserError(f"--policy {p!r}: expected one of {', '.join(EP.POLICIES)}, baselines or all")
     return out
 
 
+def _families(text: str) -> list[str]:
+    if text == "all":
+        return list(D.FAMILIES)
+    try:
+        return [D.canonical_family(f.strip()) for f in text.split(",")]
+    except ValueError as e:
+        raise UserError(f"--family: {e}") from None
+
+
+def _splits(text: str) -> list[str]:
+    splits = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [s for s in splits if s not in SPLITS]
+    if bad or not splits:
+        raise UserError(f"--split {text!r}: expected comma-separated names out of {', '.join(SPLITS)}")
+    return splits
+
+
 def main(argv=None) -> dict:
+    """The CLI (see the module docstring); every input is checked before anything compiles."""
     args = _parser().parse_args(argv)
     from .configs import get_config
     cfg = get_config(args.config, args.set)
-    splits = [x.strip() for x in (args.split or cfg.eval.split).split(",") if x.strip()]
-    families = list(D.FAMILIES) if args.family == "all" else [D.canonical_family(f) for f in args.family.split(",")]
+    splits = _splits(args.split or cfg.eval.split)
+    families = _families(args.family)
     policies = _policies(args.policy)
+    if args.max_episodes is not None and args.max_episodes < 0:
+        raise UserError(f"--max-episodes must be >= 0, got {args.max_episodes}")
+    out_dir = Path(args.out) if args.out else Path(cfg.eval.out_dir) / cfg.name / "eval" / "_".join(splits)
+    check_output_dir(out_dir)
+    root = data_root(cfg, args.data, build=args.build_data)
     if "model" in policies:
         if args.checkpoint is None:
-            raise SystemExit("--checkpoint is required for --policy model")
+            raise UserError("--checkpoint is required for --policy model")
         params, info = load_params(cfg, args.checkpoint)
+        check_dataset(root, info["config"])
         print(f"checkpoint {info['path']} (step {info['step']})")
     else:
         params = baseline_params(cfg)
-    out_dir = Path(args.out) if args.out else Path(cfg.eval.out_dir) / cfg.name / "eval" / "_".join(splits)
+    for split in splits:
+        for fam in families:
+            try:
+                ds.load_split(root, fam, split)            # meaning-level checks of the episode files, now
+            except FileNotFoundError:
+                pass
     t0 = time.time()
     results, records = {}, {}
-    root = data_root(cfg, args.data)
     n_max = cfg.eval.max_episodes if args.max_episodes is None else args.max_episodes
     sizes = merge_sizes(*(split_sizes(cfg, root, s, make_tokenizer(cfg), n_max) for s in splits))
     for split in splits:
@@ -510,4 +565,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli_main(main))

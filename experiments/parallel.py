@@ -11,18 +11,22 @@ Multi-host: `maybe_initialize_distributed` calls `jax.distributed.initialize()` 
 variables are set (JAX_COORDINATOR_ADDRESS, or a cluster environment JAX detects itself: SLURM, Open MPI,
 Kubernetes/GKE via JAX_NUM_PROCESSES + JAX_PROCESS_ID), before any other JAX call. The mesh then spans the
 devices of every process (`jax.devices()`); each process feeds the same replicated data (the dataset is small
-and deterministic), so no per-host input pipeline is needed.
+and deterministic), so no per-host input pipeline is needed. Host-side work that must happen once (building the
+dataset, writing logs, checkpoints and the evaluation) runs on process 0; the others wait for it through the
+coordinator's key-value store (`main_done` / `wait_for_main`), polling without a deadline, since building a
+dataset or evaluating can take far longer than any fixed timeout.
 """
 from __future__ import annotations
 
 import os
+import time
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 __all__ = ["DATA_AXIS", "maybe_initialize_distributed", "make_mesh", "replicated", "batch_sharding", "init_on_host",
-           "shard_batch", "check_batch_divisible", "replicate"]
+           "shard_batch", "check_batch_divisible", "replicate", "is_main_process", "main_done", "wait_for_main"]
 
 DATA_AXIS = "data"
 # NVLink multicast stays off unless a caller sets these explicitly: on shared multi-GPU hosts a program using it
@@ -99,7 +103,7 @@ def init_on_host(init_fn, mesh: Mesh | None = None):
     draws the 54M numbers in 1.9 s (XLA's cheap code generation, `layers.init_program`; the default optimisation
     level took 30.9 s and 0.3 s on the same host). Threefry is integer arithmetic, so the keys and bits are the
     ones the GPU would draw."""
-    cpu = jax.devices("cpu")[0]
+    cpu = jax.local_devices(backend="cpu")[0]     # this process's CPU (jax.devices("cpu")[0] is process 0's)
     with jax.default_device(cpu):
         out = init_fn()
     return jax.device_put(out, replicated(mesh) if mesh is not None else jax.devices()[0])
@@ -110,3 +114,35 @@ def replicate(tree, mesh: Mesh | None):
     if mesh is None:
         return tree
     return jax.device_put(tree, replicated(mesh))
+
+
+def is_main_process() -> bool:
+    """Process 0 (the only one of a single-process run) writes files, logs and progress bars."""
+    return jax.process_index() == 0
+
+
+def _client():
+    from jax._src import distributed
+    return distributed.global_state.client
+
+
+def main_done(name: str) -> None:
+    """Process 0 tells the others that the once-only step `name` has finished (no-op with one process)."""
+    if jax.process_count() > 1 and is_main_process():
+        _client().key_value_set(f"p3nav/{name}", "done")
+
+
+def wait_for_main(name: str, poll_s: float = 60.0) -> float:
+    """Processes other than 0 block until process 0 calls main_done(name), however long that takes (each wait
+    is bounded by `poll_s` only so that an interrupt gets through); returns the seconds waited."""
+    t0 = time.perf_counter()
+    if jax.process_count() == 1 or is_main_process():
+        return 0.0
+    client = _client()
+    while True:
+        try:
+            client.blocking_key_value_get(f"p3nav/{name}", int(poll_s * 1000))
+            return time.perf_counter() - t0
+        except Exception as e:      # jaxlib's runtime error; only a deadline means "not yet"
+            if "DEADLINE" not in str(e).upper() and "timed out" not in str(e).lower():
+                raise

@@ -76,7 +76,8 @@ class EpisodeExtras(NamedTuple):
 
 
 def data_dir(cfg) -> Path:
-    return Path(cfg.train.data_root) / cfg.name
+    from .build_dataset import dataset_dir
+    return dataset_dir(cfg)
 
 
 def num_episodes(data: TrainData) -> int:

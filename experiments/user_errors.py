@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
+from envs_mjx.dataset import DatasetError
 from envs_mjx.episodes_io import EpisodeFormatError
 from p3nav_jax.checkpoint import CheckpointError
 
@@ -24,7 +25,7 @@ class UserError(ValueError):
     """An input that names something that is not there or not usable (a path, an episode id, a policy)."""
 
 
-USER_ERRORS = (UserError, ConfigError, CheckpointError, EpisodeFormatError, FileNotFoundError, FileExistsError,
+USER_ERRORS = (UserError, ConfigError, CheckpointError, EpisodeFormatError, DatasetError, FileNotFoundError, FileExistsError,
                NotADirectoryError, IsADirectoryError, PermissionError)
 
 

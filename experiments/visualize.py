@@ -333,10 +333,20 @@ def main(argv=None):
     ap.add_argument("--min-score", type=float, default=0.3, help="detections shown from this score")
     ap.add_argument("--fps", type=float, default=1.0)
     args = ap.parse_args(argv)
-    from .configs import get_config
+    from .configs import ConfigError, get_config
+    from .user_errors import check_output_dir
     cfg = get_config(args.config, args.set)
-    params, info = EV.load_params(cfg, args.checkpoint)
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise ConfigError(f"--fps must be a positive number, got {args.fps}")
+    if not 0.0 <= args.min_score <= 1.0:
+        raise ConfigError(f"--min-score must be in [0, 1], got {args.min_score}")
+    EV._families(args.family)
+    EV._splits(args.split or cfg.eval.split)
     out = args.out or str(Path(cfg.eval.out_dir) / cfg.name / "pictures")
+    check_output_dir(out)
+    root = EV.data_root(cfg, args.data, build=False)
+    params, info = EV.load_params(cfg, args.checkpoint)
+    EV.check_dataset(root, info["config"])
     png, mp4, rec = render_episode(cfg, params, args.episode, args.family, args.split or cfg.eval.split, args.data,
                                    out, args.min_score, args.fps)
     print(f"checkpoint {info['path']}: episode {args.episode}: " +
@@ -346,4 +356,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+    from .user_errors import cli_main
+    sys.exit(cli_main(main))

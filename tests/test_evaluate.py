@@ -16,6 +16,7 @@ from envs_mjx import dataset as ds
 from envs_mjx.navgraph import geodesic_lookup
 from experiments import ablate as AB
 from experiments import build_dataset as bd
+from experiments.user_errors import UserError
 from experiments import evaluate as EV
 from experiments import eval_data as D
 from experiments import eval_policies as EP
@@ -339,8 +340,8 @@ def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
     js = json.loads((out / "results.json").read_text())
     assert js["results"]["expert"]["SynR2R-CE"]["val_unseen"]["sr"] >= 0.95
     assert len(list(out.glob("predictions_*.json"))) == 6
-    with pytest.raises(SystemExit):
-        EV.main(["--config", "tiny", "--data", str(root), "--policy", "model"])   # a checkpoint is required
+    with pytest.raises(UserError, match="--checkpoint is required"):
+        EV.main(["--config", "tiny", "--data", str(root), "--policy", "model"])
 
 
 def test_ablation_variants():
