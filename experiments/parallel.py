@@ -26,7 +26,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 __all__ = ["DATA_AXIS", "maybe_initialize_distributed", "make_mesh", "replicated", "batch_sharding", "init_on_host",
-           "shard_batch", "check_batch_divisible", "replicate", "is_main_process", "main_done", "wait_for_main"]
+           "shard_batch", "check_batch_divisible", "replicate", "is_main_process", "main_done", "wait_for_main",
+           "host_local"]
 
 DATA_AXIS = "data"
 # NVLink multicast stays off unless a caller sets these explicitly: on shared multi-GPU hosts a program using it
@@ -114,6 +115,18 @@ def replicate(tree, mesh: Mesh | None):
     if mesh is None:
         return tree
     return jax.device_put(tree, replicated(mesh))
+
+
+def host_local(tree):
+    """Replicated arrays -> this process's copy as NumPy (a multi-process array cannot be fetched whole with
+    device_get); other leaves as they are. For the writes process 0 does alone (checkpoints, evaluation)."""
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if not x.sharding.is_fully_replicated:
+                raise ValueError(f"host_local: a sharded {x.shape} array has no whole copy on this process")
+            x = x.addressable_data(0)
+        return x
+    return jax.tree_util.tree_map(one, tree)
 
 
 def is_main_process() -> bool:

@@ -3,8 +3,9 @@
 One run = build (or find) the data, pretrain, fine-tune, evaluate (`make train` runs the `tiny` preset end to
 end). The steps are `experiments.make_train`'s compiled programs; this file is the host loop around them:
 
-- run directory (default runs/NAME): config.json (the full config), run.json (code version from git, command,
-  devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.safetensors (atomic, the last
+- run directory (default runs/NAME), locked against a second process while a run trains in it (`.lock`):
+  config.json (the full config), run.json (code version from git, command, jax / jaxlib / mujoco / numpy
+  versions, XLA_FLAGS, devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.safetensors (atomic, the last
   `train.keep_checkpoints` kept), pretrained/ (the last pretraining checkpoint), loss_curves.png,
   summary.json (timings: iterations/s and agent planning steps/s per phase; a resumed run's also keeps the
   earlier processes' under 'earlier') and eval.md;
@@ -13,16 +14,19 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
   at the end of pretraining and at the end; a phase cut short by its wall-clock budget (`train.pretrain_seconds`,
   `train.finetune_seconds`) ends with a checkpoint under the phase-end name that records `iterations_run` (of
   that phase);
-- `--resume` continues from the last complete checkpoint; the state, data and mini-batch draws are pure
+- `--resume` continues from the newest intact checkpoint (a damaged newer one is reported and skipped), after
+  checking its config, before the dataset is built or anything compiles; the state, data and mini-batch draws are pure
   functions of it, so the resumed run computes exactly the losses the uninterrupted run would (a SIGKILL loses
   at most the iterations since that checkpoint). Without `--resume` an existing run directory with checkpoints
   is an error, never silently overwritten;
-- a bad config key or value, an existing run directory or a resume config mismatch exit with status 2 and a
-  message; a non-finite loss or gradient stops the run with a message naming the iteration and the loss terms (exit
+- a bad config key or value (types and ranges, experiments.configs.checks), an unusable or busy run directory,
+  an existing run directory or a resume config mismatch exit with status 2 and a one-line message before any
+  compilation; a non-finite loss or gradient stops the run with a message naming the iteration and the loss terms (exit
   status 3); the compiled step has already refused the update and no checkpoint is written after it, so the
   last checkpoint is the last good state;
 - with several devices the mini-batch is sharded over all of them (`experiments.parallel`), multi-host when
-  the coordinator variables are set.
+  the coordinator variables are set: process 0 alone builds the dataset, writes the log, checkpoints and
+  progress bar and runs the end-of-run evaluation; the other processes wait for it.
 
 `run_training(cfg, out_dir)` is the same as a function (used by experiments.ablate); it returns the path of
 the final checkpoint.
@@ -43,8 +47,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from p3nav_jax.checkpoint import (CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint,
-                                  save_checkpoint)
+from p3nav_jax.checkpoint import (CheckpointError, latest_checkpoint, latest_intact_checkpoint, list_checkpoints,
+                                  load_checkpoint, read_config, save_checkpoint)
 
 from . import parallel
 from .configs import ConfigError, add_config_arguments, get_config, to_dict
@@ -117,6 +121,7 @@ def _floats(metrics: dict) -> dict:
 
 
 def _save(ckdir, step, state, cfg, phase, keep, iterations_run=None):
+    state = parallel.host_local(state)
     extra = {"key": state["key"], "phase": phase}
     if iterations_run is not None:          # a phase cut by its time budget (train.*_seconds)
         extra["iterations_run"] = int(iterations_run)
@@ -129,6 +134,16 @@ def _check_resume_config(stored: dict, cfg) -> None:
     if diffs:
         raise CheckpointError("cannot resume: the checkpoint was written with a different config:\n  "
                               + "\n  ".join(diffs))
+
+
+class _NoLog:
+    """The JSONL log of processes other than 0 (process 0 writes the run's only one)."""
+
+    def write(self, record: dict) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _write_json(path: Path, obj) -> None:
@@ -194,38 +209,118 @@ def with_earlier(summary: dict, path: Path, *, resumed: bool, log=print) -> dict
     return {**summary, "earlier": list(prev.pop("earlier", [])) + [prev]}
 
 
+class RunDirectoryLock:
+    """An exclusive advisory lock (fcntl.flock) on {run}/.lock for as long as a process trains in the run
+    directory: a second `train` on the same directory stops at once instead of interleaving checkpoints. The
+    kernel drops the lock when the process dies, so a killed run leaves nothing to clean up."""
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / ".lock"
+        self.fd = None
+
+    def __enter__(self):
+        import fcntl
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise RunDirectoryBusy(f"run directory {self.path.parent} is in use by another process (pid {holder}); "
+                                   f"wait for it or pass --out another directory") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+        if self.fd is not None:
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
+        return False
+
+
+class RunDirectoryBusy(FileExistsError):
+    """Another process holds the run directory's lock."""
+
+
+def check_run_inputs(cfg, out: Path, resume: bool, evaluate: bool, log=print) -> str | None:
+    """Everything about a run that can be wrong before any work: the baselines, the XLA options, the run
+    directory (a writable folder; without --resume, no checkpoints in it), and with --resume the config of the
+    checkpoint it continues (the newest intact one; a damaged newer one is reported and skipped) -> that
+    checkpoint's path or None. ConfigError / FileExistsError / UserError / CheckpointError."""
+    from .compile_timing import parse_xla_options
+    from .user_errors import check_output_dir
+    if evaluate:
+        _eval_policies(cfg)             # a bad baseline name fails now, not after training
+    try:
+        parse_xla_options(cfg.train.xla_options)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    check_output_dir(out)
+    existing = list_checkpoints(out / "checkpoints")
+    if existing and not resume:
+        raise FileExistsError(f"{out} already holds checkpoints ({existing[-1][1]}): pass --resume to continue that "
+                              f"run, or --out another directory")
+    latest = latest_intact_checkpoint(out / "checkpoints", warn=log) if resume and existing else None
+    if latest is not None:
+        _check_resume_config(read_config(latest)[1], cfg)
+    return latest
+
+
+def run_json(cfg, resumed_from) -> dict:
+    """run.json: code version, command, library versions (jax, jaxlib, mujoco, numpy), XLA_FLAGS, devices."""
+    import jaxlib
+    import mujoco
+    return {"code_version": code_version(), "command": sys.argv, "python": sys.version, "jax": jax.__version__,
+            "jaxlib": jaxlib.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "devices": [str(d) for d in jax.devices()],
+            "processes": jax.process_count(), "host": platform.node(),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S"), "resumed_from": resumed_from}
+
+
 def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | None = None, progress: bool = True,
                  log=print) -> str | None:
     """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
-    docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch."""
+    docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch,
+    RunDirectoryBusy when another process trains in the run directory."""
+    parallel.maybe_initialize_distributed()
+    evaluate = cfg.train.evaluate if evaluate is None else evaluate
+    out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
+    from .user_errors import check_output_dir
+    check_output_dir(out)
+    if not parallel.is_main_process():
+        return _train(cfg, out, check_run_inputs(cfg, out, resume, evaluate, log), resume, evaluate, progress, log)
+    with RunDirectoryLock(out):     # before the checks: the checkpoints it reads are not changing under it
+        return _train(cfg, out, check_run_inputs(cfg, out, resume, evaluate, log), resume, evaluate, progress, log)
+
+
+def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool, log) -> str | None:
     from .build_dataset import build as build_dataset
     from .compile_timing import compile_timed, parse_xla_options
     from .fault_injection import poison_array
     from .make_train import compiled_steps
     from .train_data import load_train_data
 
-    parallel.maybe_initialize_distributed()
     t_start = time.perf_counter()
     tcfg = cfg.train
-    evaluate = tcfg.evaluate if evaluate is None else evaluate
-    if evaluate:
-        _eval_policies(cfg)             # a bad baseline name fails now, not after training
-    try:
-        xla = parse_xla_options(tcfg.xla_options)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
+    xla = parse_xla_options(tcfg.xla_options)
     P, F = int(tcfg.pretrain_iters), int(tcfg.finetune_iters)
-    out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
     ckdir = out / "checkpoints"
-    out.mkdir(parents=True, exist_ok=True)
-    existing = list_checkpoints(ckdir)
-    if existing and not resume:
-        raise FileExistsError(f"{out} already holds checkpoints ({existing[-1][1]}): pass --resume to continue that "
-                              f"run, or --out another directory")
-    main_proc = jax.process_index() == 0
+    main_proc = parallel.is_main_process()
+    progress = progress and main_proc                     # one progress bar and one log, process 0's
+    if not main_proc:
+        log = lambda *a, **k: None
 
     # ---------------------------------------------------------------------------------------- data
-    build_dataset(cfg, out_root=tcfg.data_root, progress=progress)
+    if main_proc:    # a resumed run keeps the data it trained on, even when the generator's sources changed
+        build_dataset(cfg, out_root=tcfg.data_root, progress=progress, rebuild_stale=not resume)
+        parallel.main_done("dataset")
+    else:
+        parallel.wait_for_main("dataset")
     t0 = time.perf_counter()
     mesh = parallel.make_mesh() if len(jax.devices()) > 1 else None
     place = (lambda t: parallel.replicate(t, mesh)) if mesh is not None else (
@@ -237,10 +332,8 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     fns, pre_jit, fin_jit = compiled_steps(cfg, mesh)
 
     # ---------------------------------------------------------------------------------------- state
-    latest = latest_checkpoint(ckdir) if resume else None
-    if latest is not None:
+    if latest is not None:           # the newest intact checkpoint, its config checked (check_run_inputs)
         ck = load_checkpoint(latest)
-        _check_resume_config(ck["config"], cfg)
         step, phase = int(ck["step"]), ck["extra"]["phase"]
         state = {"params": ck["params"], "opt": ck["opt_state"], "key": ck["extra"]["key"]}
         log(f"resuming from {latest} (iteration {step}, {phase})")
@@ -257,13 +350,11 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
         phase = "finetune"
     if main_proc:   # after the resume check: a refused resume leaves the run directory as it was
         _write_json(out / "config.json", to_dict(cfg))
-        _write_json(out / "run.json", {"code_version": code_version(), "command": sys.argv, "python": sys.version,
-                                       "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
-                                       "host": platform.node(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                       "resumed_from": latest})
+        _write_json(out / "run.json", run_json(cfg, latest))
     state = place(state)
 
-    jsonl = JsonlLog(out / "train.jsonl", truncate_after=step if latest is not None else None)
+    jsonl = JsonlLog(out / "train.jsonl", truncate_after=step if latest is not None else None) if main_proc \
+        else _NoLog()
     bar = Progress(P + F, start=step, desc=phase, show=_SHOW[phase], disable=not progress)
     timings = {}
     last_ckpt = latest_checkpoint(ckdir)
@@ -374,8 +465,8 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
         jsonl.close()
     final_path = latest_checkpoint(ckdir)
 
-    records = read_jsonl(out / "train.jsonl")
-    if records and main_proc:
+    records = read_jsonl(out / "train.jsonl") if main_proc else []
+    if records:
         plot_curves([r for r in records if "event" not in r], out / "loss_curves.png", _PANELS)
     timings["total_s"] = time.perf_counter() - t_start
     summary = {"final_checkpoint": final_path, "iterations": step, "timings": timings,
@@ -403,11 +494,13 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
         # should show that it got there (eval.log_steps adds a line per planning step)
         log(f"evaluating {cfg.train.family} {cfg.eval.split} ({', '.join(_eval_policies(cfg))}; program "
             + (f"prepared and compiled during training in {warmed[0]:.0f} s)" if warmed else "compiles now)"))
-        params = jax.device_get(state["params"])
+        params = jax.device_get(parallel.host_local(state["params"]))
         _evaluate(cfg, params, out, log, prepared=None if warmed is None else warmed[1])
         timings["eval_s"] = time.perf_counter() - t0
         log(f"evaluation took {timings['eval_s']:.0f} s")
         _write_json(out / "summary.json", {**summary, "timings": timings})
+    if evaluate:     # the evaluation runs on process 0 alone; the others wait for it (no deadline)
+        parallel.main_done("evaluation") if main_proc else parallel.wait_for_main("evaluation")
     log(f"run directory {out} ({time.perf_counter() - t_start:.0f} s in all)")
     return final_path
 
@@ -435,6 +528,8 @@ def _exit_now(code: int) -> int:
 
 
 def main(argv=None) -> int:
+    """The CLI: 0 done, 2 a user error (one line on stderr, before any compilation), 3 a non-finite loss."""
+    from .user_errors import USER_ERRORS, one_line
     args = _parser().parse_args(argv)
     try:
         cfg = get_config(args.config, args.set)
@@ -443,9 +538,9 @@ def main(argv=None) -> int:
     except NonFiniteLoss as e:
         print(f"error: {e}", file=sys.stderr)
         return _exit_now(3)
-    except (ConfigError, FileExistsError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return _exit_now(2)
     return 0
 
 

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["CheckpointError", "save_checkpoint", "latest_checkpoint", "list_checkpoints", "load_checkpoint",
-           "config_differences", "latest_intact_checkpoint"]
+           "config_differences", "latest_intact_checkpoint", "read_config"]
 
 FORMAT = "p3nav-jax-checkpoint"
 VERSION = 2                     # safetensors; version 1 is the .npz format (read only)
@@ -346,6 +346,23 @@ def _read_npz(path: Path) -> tuple[dict, dict]:
             return archive[entry["array"]].view(jnp.dtype(entry["dtype"])).reshape(entry["shape"])
         trees = {name: _decode(meta["trees"][name], tensor) for name in _TREES}
     return meta, trees
+
+
+def read_config(path) -> tuple[int, dict]:
+    """(step, config dict) of a checkpoint from its metadata alone (the tensors are not read)."""
+    path = Path(path)
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as archive:
+                meta = json.loads(bytes(archive["__meta__"]).decode("utf-8"))
+            return int(meta["step"]), meta["config"]
+        with open(path, "rb") as f:
+            n = struct.unpack("<Q", f.read(8))[0]
+            meta = json.loads(f.read(n).decode("utf-8")).get("__metadata__") or {}
+        return int(meta["step"]), json.loads(meta["config"])
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError, TypeError, UnicodeDecodeError,
+            struct.error) as e:
+        raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt ({type(e).__name__}: {e})") from e
 
 
 def latest_intact_checkpoint(directory, warn=None) -> str | None:
