@@ -21,6 +21,7 @@ map_text_latents (U, C_m) float16, the embedded map descriptions (`template_text
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -31,13 +32,14 @@ from pathlib import Path
 import numpy as np
 
 from . import episodes_io as eio
+from .episode_checks import HouseGeometry, check_episodes
 from .episodes import FAMILIES, SPLITS, house_id
 from .scene_types import Room, Scene, SceneObject
 from .targets import HouseTables, house_tables, stack_tables
 
 __all__ = ["DatasetError", "MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz", "write_house",
            "load_house", "HouseRecord", "house_scene", "house_navgraph", "load_manifest", "episode_paths",
-           "load_split", "load_tables", "episode_arrays", "hash_config", "seed_of"]
+           "load_split", "load_tables", "episode_arrays", "hash_config", "seed_of", "house_geometry"]
 
 MANIFEST = "manifest.json"
 
@@ -203,11 +205,34 @@ def episode_paths(root, family: str, split: str) -> tuple[Path, Path]:
     return d / f"{split}.json.gz", d / f"{split}_gt.json.gz"
 
 
-def load_split(root, family: str, split: str):
-    """(episodes, instruction_vocab, gt) of one family and split (validated by episodes_io)."""
+def load_split(root, family: str, split: str, check: bool = True):
+    """(episodes, instruction_vocab, gt) of one family and split, validated by episodes_io (format) and, when
+    `check`, against the dataset's houses (episode_checks: positions, geodesics, viewpoint ids)."""
     ep_path, gt_path = episode_paths(root, family, split)
     episodes, vocab = eio.read_episodes(str(ep_path))
+    if check:
+        check_episodes(episodes, lambda scene_id: house_geometry(root, seed_of(scene_id)), str(ep_path))
     return episodes, vocab, eio.read_gt(str(gt_path))
+
+
+def house_geometry(root, seed: int) -> HouseGeometry:
+    """What episode_checks needs of a stored house (read once per file version)."""
+    stem = Path(root) / "houses" / house_stem(seed)
+    meta_path, npz_path = stem.with_suffix(".json"), stem.with_suffix(".npz")
+    if not meta_path.is_file() or not npz_path.is_file():
+        raise FileNotFoundError(f"{meta_path}: house {house_id(seed)} is not in this dataset")
+    return _house_geometry(str(meta_path.resolve()), str(npz_path.resolve()), meta_path.stat().st_mtime_ns,
+                           npz_path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _house_geometry(meta_path: str, npz_path: str, *_mtimes) -> HouseGeometry:
+    meta = json.loads(Path(meta_path).read_text())
+    with np.load(npz_path) as z:      # lazy: only these arrays are read
+        a = {k: z[k] for k in ("occupancy", "occ_origin", "occ_resolution", "vp_xy", "vp_mask", "vp_geodesic")}
+    return HouseGeometry(tuple(meta["bounds"]), a["occupancy"], np.asarray(a["occ_origin"], np.float64),
+                         float(a["occ_resolution"]), np.asarray(a["vp_xy"], np.float64), a["vp_mask"].astype(bool),
+                         a["vp_geodesic"], len(meta["objects"]))
 
 
 # ------------------------------------------------------------------------------------------- arrays

@@ -2,8 +2,9 @@
 
 `{split}.json.gz`: {"episodes": [...], "instruction_vocab": {...}} and `{split}_gt.json.gz`:
 {episode_id: {"locations", "forward_steps", "actions"}}, field for field as docs/reference.md lists.
-The reader validates every episode and names the episode and field of the first problem it finds, so a
-malformed file fails at load time, not in the middle of training.
+The reader validates every episode (and that the list is non-empty with unique ids) and names the episode and
+field of the first problem it finds, so a malformed file fails at load time, not in the middle of training;
+`episode_checks` adds the checks against the houses.
 
 Coordinates: VLN-CE (habitat) is y-up with the agent looking along -z; our houses are z-up with yaw
 counter-clockwise from +x. `habitat_to_world` / `world_to_habitat` convert positions (x, y, z)_hab =
@@ -218,11 +219,19 @@ def read_episodes(path: str) -> tuple[list[Episode], dict]:
         raise EpisodeFormatError(f"{path}: top level must be an object with an 'episodes' list")
     if not isinstance(data["episodes"], list):
         raise EpisodeFormatError(f"{path}: 'episodes' must be a list")
+    if not data["episodes"]:
+        raise EpisodeFormatError(f"{path}: 'episodes' is empty (a split needs at least one episode)")
     vocab = _validate_vocab(data["instruction_vocab"], path) if "instruction_vocab" in data else {}
     try:
         episodes = [parse_episode(e, i) for i, e in enumerate(data["episodes"])]
     except EpisodeFormatError as e:
         raise EpisodeFormatError(f"{path}: {e}") from None
+    first: dict[str, int] = {}
+    for i, ep in enumerate(episodes):
+        if ep.episode_id in first:
+            raise EpisodeFormatError(f"{path}: episode {ep.episode_id!r} (#{i}): field 'episode_id' must be unique, "
+                                     f"got the id of episode #{first[ep.episode_id]} again")
+        first[ep.episode_id] = i
     return episodes, vocab
 
 

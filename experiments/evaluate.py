@@ -526,20 +526,20 @@ def main(argv=None) -> dict:
     out_dir = Path(args.out) if args.out else Path(cfg.eval.out_dir) / cfg.name / "eval" / "_".join(splits)
     check_output_dir(out_dir)
     root = data_root(cfg, args.data, build=args.build_data)
-    if "model" in policies:
-        if args.checkpoint is None:
-            raise UserError("--checkpoint is required for --policy model")
-        params, info = load_params(cfg, args.checkpoint)
-        check_dataset(root, info["config"])
-        print(f"checkpoint {info['path']} (step {info['step']})")
-    else:
-        params = baseline_params(cfg)
+    if "model" in policies and args.checkpoint is None:
+        raise UserError("--checkpoint is required for --policy model")
     for split in splits:
         for fam in families:
             try:
                 ds.load_split(root, fam, split)            # meaning-level checks of the episode files, now
             except FileNotFoundError:
                 pass
+    if "model" in policies:
+        params, info = load_params(cfg, args.checkpoint)
+        check_dataset(root, info["config"])
+        print(f"checkpoint {info['path']} (step {info['step']})")
+    else:
+        params = baseline_params(cfg)
     t0 = time.time()
     results, records = {}, {}
     n_max = cfg.eval.max_episodes if args.max_episodes is None else args.max_episodes
