@@ -266,6 +266,9 @@ def check_run_inputs(cfg, out: Path, resume: bool, evaluate: bool, log=print) ->
         raise FileExistsError(f"{out} already holds checkpoints ({existing[-1][1]}): pass --resume to continue that "
                               f"run, or --out another directory")
     latest = latest_intact_checkpoint(out / "checkpoints", warn=log) if resume and existing else None
+    if resume and existing and latest is None:
+        raise CheckpointError(f"cannot resume: none of the {len(existing)} checkpoint(s) in {out / 'checkpoints'} "
+                              f"reads back intact (move them away to start afresh)")
     if latest is not None:
         _check_resume_config(read_config(latest)[1], cfg)
     return latest
