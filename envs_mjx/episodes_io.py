@@ -113,6 +113,20 @@ def _vector(where, key, v, n) -> tuple[float, ...]:
     return tuple(_number(where, f"{key}[{i}]", x) for i, x in enumerate(v))
 
 
+def points(where, key, v) -> np.ndarray:
+    """(T, 3) float64 of a non-empty list of [x, y, z] numbers; the error names the first bad point. One NumPy
+    conversion when the list is well-formed (the common case: gt files hold ~70k points)."""
+    if not isinstance(v, list) or not v:
+        _fail(where, key, "a non-empty list of [x, y, z]", v)
+    try:
+        arr = np.array(v)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is not None and arr.dtype.kind in "if" and arr.ndim == 2 and arr.shape[1] == 3 and np.isfinite(arr).all():
+        return arr.astype(np.float64)
+    return np.asarray([_vector(where, f"{key}[{i}]", p, 3) for i, p in enumerate(v)], np.float64)
+
+
 def _require(where, container: Any, key: str, label: str | None = None):
     """container[key], or an error naming the dotted field `label` (default: key)."""
     label = label or key
@@ -262,10 +276,7 @@ def read_gt(path: str) -> dict[str, dict]:
         for key in ("locations", "forward_steps", "actions"):
             if not isinstance(rec, dict) or key not in rec:
                 raise EpisodeFormatError(f"{where}: missing field {key!r}")
-        locs = rec["locations"]
-        if not isinstance(locs, list) or not locs:
-            _fail(where, "locations", "a non-empty list of [x, y, z]", locs)
-        locs = np.asarray([_vector(where, f"locations[{i}]", p, 3) for i, p in enumerate(locs)], np.float64)
+        locs = points(where, "locations", rec["locations"])
         actions = rec["actions"]
         if not isinstance(actions, list) or any(a not in (0, 1, 2, 3) or isinstance(a, bool) for a in actions):
             _fail(where, "actions", "a list of ints in {0 stop, 1 forward, 2 left, 3 right}", actions)

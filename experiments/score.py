@@ -31,25 +31,38 @@ from envs_mjx.dataset import atomic_write_json
 
 from .user_errors import UserError, check_input_path, check_output_dir, cli_main
 
-__all__ = ["SUCCESS_DISTANCE", "STATS_KEYS", "dtw", "episode_metrics", "read_predictions", "score", "stats", "main"]
+__all__ = ["SUCCESS_DISTANCE", "STATS_KEYS", "dtw", "dtw_batch", "episode_metrics", "read_predictions", "score", "stats", "main"]
 
 SUCCESS_DISTANCE = 3.0
 STATS_KEYS = ("distance_to_goal", "success", "spl", "oracle_success", "ndtw", "sdtw", "path_length")
 
 
 def dtw(a: np.ndarray, b: np.ndarray) -> float:
-    """Exact dynamic time warping cost between paths a (N, D) and b (M, D), Euclidean point cost; the
-    recursion runs along anti-diagonals, each one vectorised."""
-    cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
-    n, m = cost.shape
-    acc = np.full((n + 1, m + 1), np.inf)
-    acc[0, 0] = 0.0
-    for k in range(2, n + m + 1):                  # cells (i, j), 1-based, with i + j = k
-        i = np.arange(max(1, k - m), min(n, k - 1) + 1)
-        j = k - i
-        best = np.minimum(np.minimum(acc[i - 1, j], acc[i, j - 1]), acc[i - 1, j - 1])
-        acc[i, j] = cost[i - 1, j - 1] + best
-    return float(acc[n, m])
+    """Exact dynamic time warping cost between paths a (N, D) and b (M, D), Euclidean point cost."""
+    return float(dtw_batch([a], [b])[0])
+
+
+def dtw_batch(paths: list, refs: list, chunk: int = 256) -> np.ndarray:
+    """DTW costs of pairs (paths[e] (N_e, D), refs[e] (M_e, D)) -> (E,). The recursion runs along
+    anti-diagonals, each one vectorised over the cells and over a chunk of episodes padded to its longest
+    (padding cells lie beyond (N_e, M_e), which depends only on cells before it)."""
+    out = np.empty(len(paths))
+    for s in range(0, len(paths), chunk):
+        ps, rs = paths[s:s + chunk], refs[s:s + chunk]
+        n, m = max(len(p) for p in ps), max(len(r) for r in rs)
+        a = np.stack([np.pad(p, ((0, n - len(p)), (0, 0)), mode="edge") for p in ps])
+        b = np.stack([np.pad(r, ((0, m - len(r)), (0, 0)), mode="edge") for r in rs])
+        cost = np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=-1)          # (E, n, m)
+        acc = np.full((len(ps), n + 1, m + 1), np.inf)
+        acc[:, 0, 0] = 0.0
+        for k in range(2, n + m + 1):                  # cells (i, j), 1-based, with i + j = k
+            i = np.arange(max(1, k - m), min(n, k - 1) + 1)
+            j = k - i
+            best = np.minimum(np.minimum(acc[:, i - 1, j], acc[:, i, j - 1]), acc[:, i - 1, j - 1])
+            acc[:, i, j] = cost[:, i - 1, j - 1] + best
+        rows = np.arange(len(ps))
+        out[s:s + len(ps)] = acc[rows, [len(p) for p in ps], [len(r) for r in rs]]
+    return out
 
 
 def _path_length(p: np.ndarray) -> float:
@@ -57,13 +70,14 @@ def _path_length(p: np.ndarray) -> float:
 
 
 def episode_metrics(path: np.ndarray, stopped: bool, reference: np.ndarray, goal: np.ndarray,
-                    shortest: float) -> dict:
+                    shortest: float, dtw_cost: float | None = None) -> dict:
     """VLN-CE metrics of one episode: path (T, 3) predicted positions, reference (R, 3) gt locations, goal (3,),
-    shortest: the start-goal geodesic (m)."""
+    shortest: the start-goal geodesic (m); dtw_cost: DTW(path, reference) when computed already."""
     d_goal = np.linalg.norm(path - goal, axis=1)
     length = _path_length(path)
     success = float(bool(stopped) and d_goal[-1] < SUCCESS_DISTANCE)
-    ndtw = math.exp(-dtw(path, reference) / (len(reference) * SUCCESS_DISTANCE))
+    cost = dtw(path, reference) if dtw_cost is None else dtw_cost
+    ndtw = math.exp(-cost / (len(reference) * SUCCESS_DISTANCE))
     return {"distance_to_goal": float(d_goal[-1]), "success": success,
             "spl": success * shortest / max(shortest, length) if max(shortest, length) > 0 else success,
             "oracle_success": float((d_goal < SUCCESS_DISTANCE).any()), "ndtw": ndtw, "sdtw": success * ndtw,
@@ -84,15 +98,13 @@ def read_predictions(path) -> dict[str, dict]:
         where = f"{path}: episode {eid!r}"
         if not isinstance(steps, list) or not steps:
             raise UserError(f"{where}: expected a non-empty list of steps")
-        pts = []
-        for i, s in enumerate(steps):
-            if not isinstance(s, dict) or "position" not in s:
-                raise UserError(f"{where} step {i}: expected an object with 'position' (and 'heading', 'stop')")
-            try:
-                pts.append(eio._vector(where, f"[{i}].position", s["position"], 3))
-            except eio.EpisodeFormatError as e:
-                raise UserError(str(e)) from None
-        out[str(eid)] = {"path": np.asarray(pts, np.float64), "stop": bool(steps[-1].get("stop", False))}
+        if not all(isinstance(x, dict) and "position" in x for x in steps):
+            raise UserError(f"{where}: expected steps {{'position', 'heading', 'stop'}}")
+        try:
+            pts = eio.points(where, "position", [x["position"] for x in steps])
+        except eio.EpisodeFormatError as e:
+            raise UserError(str(e)) from None
+        out[str(eid)] = {"path": pts, "stop": bool(steps[-1].get("stop", False))}
     return out
 
 
@@ -119,8 +131,10 @@ def score(predictions: dict, gt: dict, episodes_file=None, allow_missing: bool =
     no_target = [e for e in predictions if e not in targets]
     if no_target:
         raise UserError(f"the episodes file has no episode(s) {no_target[:5]}")
-    return {eid: episode_metrics(p["path"], p["stop"], gt[eid]["locations"], *targets[eid])
-            for eid, p in predictions.items()}
+    ids = list(predictions)
+    costs = dtw_batch([predictions[e]["path"] for e in ids], [gt[e]["locations"] for e in ids])
+    return {eid: episode_metrics(predictions[eid]["path"], predictions[eid]["stop"], gt[eid]["locations"],
+                                 *targets[eid], dtw_cost=c) for eid, c in zip(ids, costs)}
 
 
 def stats(per_episode: dict[str, dict]) -> dict:

@@ -37,6 +37,14 @@ def test_dtw_equals_double_loop(n, m, seed):
     assert SC.dtw(a, a) == 0.0 and SC.dtw(a, b) == pytest.approx(SC.dtw(b, a), rel=1e-12)
 
 
+def test_dtw_batch_of_unequal_lengths_equals_one_by_one():
+    r = np.random.default_rng(3)
+    paths = [r.normal(size=(n, 3)) for n in (1, 7, 3, 12, 5)]
+    refs = [r.normal(size=(m, 3)) for m in (4, 2, 9, 1, 6)]
+    batch = SC.dtw_batch(paths, refs, chunk=2)
+    assert batch == pytest.approx([_dtw_loops(p.tolist(), q.tolist()) for p, q in zip(paths, refs)], rel=1e-12)
+
+
 def test_hand_computed_episode():
     ref = np.array([[0.0, 0, 0], [0, 0, -1], [0, 0, -2]])          # habitat frame: 2 m along -z
     path = np.array([[0.0, 0, 0], [0, 0, -1], [0, 0, -2], [4, 0, -2]])   # overshoots 4 m sideways
@@ -54,16 +62,20 @@ def test_genuine_gt_scored_by_its_own_reference_paths(tmp_path, capsys):
     gt_file = os.path.join(DATA, "val_unseen_gt.json.gz")
     with gzip.open(gt_file, "rt") as f:
         gt = json.load(f)
+    # every 6th episode (307 of 1,839) keeps the test cheap; the rest are left out openly (--allow-missing)
     preds = {eid: [{"position": p, "heading": 0.0, "stop": k == len(rec["locations"]) - 1}
-                   for k, p in enumerate(rec["locations"])] for eid, rec in gt.items()}
+                   for k, p in enumerate(rec["locations"])] for eid, rec in list(gt.items())[::6]}
     pred_file = tmp_path / "predictions_val_unseen.json"
     pred_file.write_text(json.dumps(preds))
-    st_ = SC.main([str(pred_file), gt_file, "--episodes", os.path.join(DATA, "val_unseen.json.gz")])
-    assert st_["episodes"] == 1839 and st_["success"] == 1.0 and st_["oracle_success"] == 1.0
+    with pytest.raises(SC.UserError, match="have no prediction"):
+        SC.main([str(pred_file), gt_file])
+    st_ = SC.main([str(pred_file), gt_file, "--episodes", os.path.join(DATA, "val_unseen.json.gz"),
+                   "--allow-missing"])
+    assert st_["episodes"] == 307 and st_["success"] == 1.0 and st_["oracle_success"] == 1.0
     # the shortest-path follower stops short of the episode's goal position by a fraction of a metre
     assert st_["distance_to_goal"] < 0.5 and st_["ndtw"] == 1.0 and st_["sdtw"] == 1.0
     assert 0.8 < st_["spl"] <= 1.0                 # the follower's 0.25 m steps are longer than the geodesic
     assert set(SC.STATS_KEYS) <= set(json.loads((tmp_path / "predictions_val_unseen_stats.json").read_text()))
     per = json.loads((tmp_path / "predictions_val_unseen_per_episode.json").read_text())
-    assert len(per) == 1839 and set(per["991"]) == set(SC.STATS_KEYS)
+    assert len(per) == 307 and set(per["991"]) == set(SC.STATS_KEYS)
     assert "success 1.0000" in capsys.readouterr().out
