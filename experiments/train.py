@@ -254,8 +254,7 @@ def check_run_inputs(cfg, out: Path, resume: bool, evaluate: bool, log=print) ->
     checkpoint's path or None. ConfigError / FileExistsError / UserError / CheckpointError."""
     from .compile_timing import parse_xla_options
     from .user_errors import check_output_dir
-    if evaluate:
-        _eval_policies(cfg)             # a bad baseline name fails now, not after training
+    _eval_policies(cfg)                 # a bad baseline name fails now, not after training
     try:
         parse_xla_options(cfg.train.xla_options)
     except ValueError as e:
