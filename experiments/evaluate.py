@@ -6,7 +6,10 @@ policy, bounded planning steps, metrics inside jit); the host aggregates them (`
 95 % percentile bootstrap intervals over episodes for SR and SPL) and prints the paper's tables
 (`experiments.tables`): SynREVERIE as Table 1 (SR, SPL, RGS, RGSPL), SynR2R-CE and SynRxR-CE as Table 2
 (NE, OSR, SR, SPL | NE, SR, SPL, nDTW, SDTW). Outputs in `--out` (default runs/NAME/eval/SPLIT):
-`results.json`, `tables.md`, and one VLN-CE-style prediction file per family and policy
+`results.json`, `tables.md`, per family and policy the per-episode metrics (`per_episode_{split}_{family}_{policy}
+.json`) and their means (`stats_{split}_{family}_{policy}.json`) under VLN-CE's names (distance_to_goal, success,
+spl, oracle_success, ndtw, sdtw, path_length; REVERIE: success, spl, rgs, rgspl, path_length), and one VLN-CE-style
+prediction file per family and policy, which `experiments.score` scores against a gt file
 (`predictions_{split}_{family}_{policy}.json`: {episode_id: [{"position": [x, y, z], "heading": h, "stop": bool}, ...]},
 one entry per recorded pose, habitat frame (y up) as the episode files, heading = habitat rotation about +y).
 
@@ -45,7 +48,7 @@ from .user_errors import UserError, check_output_dir, cli_main
 
 __all__ = ["evaluate_split", "evaluate", "format_tables", "load_episodes", "data_root", "aggregate_family",
            "prepare", "Prepared", "split_sizes", "merge_sizes",
-           "write_predictions", "read_predictions", "load_params", "baseline_params", "make_tokenizer", "main"]
+           "write_predictions", "read_predictions", "vlnce_metrics", "write_vlnce_metrics", "load_params", "baseline_params", "make_tokenizer", "main"]
 
 
 # =============================================================================================== data
@@ -448,6 +451,30 @@ def write_predictions(path, records: list[dict]) -> None:
     ds.atomic_write_json(path, out)
 
 
+# our per-episode metric names -> VLN-CE's (habitat-lab's VLN measures); REVERIE's grounding metrics keep theirs
+VLNCE_NAMES = {"ne": "distance_to_goal", "sr": "success", "spl": "spl", "osr": "oracle_success", "ndtw": "ndtw",
+               "sdtw": "sdtw", "path_length": "path_length", "rgs": "rgs", "rgspl": "rgspl"}
+
+
+def vlnce_metrics(records: list[dict]) -> dict[str, dict]:
+    """{episode_id: {VLN-CE metric name: value}} of evaluation records."""
+    return {str(r["episode_id"]): {VLNCE_NAMES[k]: float(v) for k, v in r["metrics"].items() if k in VLNCE_NAMES}
+            for r in records}
+
+
+def write_vlnce_metrics(out_dir, stem: str, records: list[dict]) -> tuple[Path, Path]:
+    """per_episode_{stem}.json ({episode_id: metrics}) and stats_{stem}.json (the means under VLN-CE's keys and
+    "episodes"), as VLN-CE's evaluation writes them -> the two paths."""
+    per = vlnce_metrics(records)
+    keys = list(next(iter(per.values()))) if per else []
+    stats = {k: float(np.mean([m[k] for m in per.values()])) for k in keys}
+    stats["episodes"] = len(per)
+    paths = Path(out_dir) / f"per_episode_{stem}.json", Path(out_dir) / f"stats_{stem}.json"
+    ds.atomic_write_json(paths[0], per, indent=1)
+    ds.atomic_write_json(paths[1], stats, indent=1)
+    return paths
+
+
 def read_predictions(path) -> dict[str, dict]:
     """Inverse of write_predictions -> {episode_id: {'path' (T, 3) world (x, y, yaw), 'stop': bool}}."""
     data = json.loads(Path(path).read_text())
@@ -560,7 +587,9 @@ def main(argv=None) -> dict:
         "device": str(jax.devices()[0])}))
     for (row, fam, split), recs in records.items():
         write_predictions(out_dir / f"predictions_{split}_{fam}_{row}.json", recs)
-    print(f"wrote {out_dir}/tables.md, results.json and predictions_*.json ({time.time() - t0:.0f} s)")
+        write_vlnce_metrics(out_dir, f"{split}_{fam}_{row}", recs)
+    print(f"wrote {out_dir}/tables.md, results.json, predictions_*.json, per_episode_*.json and stats_*.json "
+          f"({time.time() - t0:.0f} s)")
     return results
 
 

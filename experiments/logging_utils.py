@@ -111,11 +111,23 @@ _COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 
             (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23)]
 
 
-def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, size=(300, 560)) -> np.ndarray:
-    """One white panel with the (steps, values) curves and a legend; log-scale y when every value is > 0."""
+def _vertical_text(img: np.ndarray, text: str, x: int, y_centre: int) -> None:
+    """Write `text` bottom-to-top with its left edge at column x, centred on row y_centre."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+    tile = np.full((th + base + 2, tw + 2, 3), 255, np.uint8)
+    cv2.putText(tile, text, (1, th + 1), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    tile = np.rot90(tile)
+    y0 = max(0, min(img.shape[0] - tile.shape[0], y_centre - tile.shape[0] // 2))
+    img[y0:y0 + tile.shape[0], x:x + tile.shape[1]] = tile
+
+
+def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, size=(300, 700),
+           x_title: str = "iteration", y_title: str = "value") -> np.ndarray:
+    """One white panel with the (steps, values) curves, axis titles and a legend in a column of its own right of
+    the plot (never over a line); log-scale y when every value is > 0."""
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 60, 10, 28, 30
+    left, right, top, bottom = 72, 150, 28, 44
     pts = {k: (s, v) for k, (s, v) in series.items() if len(s) and np.isfinite(v).any()}
     if not pts:
         cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
@@ -123,8 +135,7 @@ def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, size=(3
         return img
     allv = np.concatenate([v[np.isfinite(v)] for _, v in pts.values()])
     log = bool((allv > 0).all())
-    cv2.putText(img, title + (" (log scale)" if log else ""), (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
-                cv2.LINE_AA)
+    cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     tf = (lambda v: np.log10(np.maximum(v, 1e-12))) if log else (lambda v: v)
     lo, hi = float(tf(allv).min()), float(tf(allv).max())
     if hi - lo < 1e-9:
@@ -139,12 +150,17 @@ def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, size=(3
         val = lo + frac * (hi - lo)
         y = int(h - bottom - frac * (h - top - bottom))
         label = f"{10 ** val:.3g}" if log else f"{val:.3g}"
-        cv2.putText(img, label, (2, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, label, (18, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     for frac in (0.0, 0.5, 1.0):
         s = s_lo + frac * (s_hi - s_lo)
         x = int(left + frac * (w - left - right))
         label = f"{s:.0f}" if s_hi - s_lo >= 4 else f"{s:.1f}"
-        cv2.putText(img, label, (max(x - 15, 0), h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, label, (max(x - 15, 0), h - bottom + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    (tw, _), _ = cv2.getTextSize(x_title, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+    cv2.putText(img, x_title, ((left + w - right - tw) // 2, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    _vertical_text(img, y_title + (" (log scale)" if log else ""), 2, (top + h - bottom) // 2)
     for i, (k, (s, v)) in enumerate(pts.items()):
         ok = np.isfinite(v)
         c = _COLOURS[i % len(_COLOURS)]
@@ -153,7 +169,9 @@ def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, size=(3
             cv2.polylines(img, [xy], False, c, 2 if i == 0 else 1, cv2.LINE_AA)
         else:
             cv2.circle(img, tuple(int(t) for t in xy[0, 0]), 2, c, -1)
-        cv2.putText(img, k, (w - right - 130, top + 14 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, c, 1, cv2.LINE_AA)
+        ly = top + 10 + 16 * i
+        cv2.line(img, (w - right + 8, ly - 4), (w - right + 24, ly - 4), c, 2, cv2.LINE_AA)
+        cv2.putText(img, k, (w - right + 28, ly), cv2.FONT_HERSHEY_SIMPLEX, 0.4, c, 1, cv2.LINE_AA)
     return img
 
 
@@ -176,7 +194,8 @@ def plot_curves(records: list[dict], path, panels: list[tuple[str, str, list[str
             if rows:
                 series[k.split("/", 1)[-1]] = (np.array([r["step"] for r in rows], np.float64),
                                                np.array([r[k] for r in rows], np.float64))
-        imgs.append(_panel(series, title))
+        units = {k.split("/", 1)[0] for k in keys}
+        imgs.append(_panel(series, title, y_title={"loss"}.issuperset(units) and "loss" or "value"))
     img = np.concatenate(imgs, 0) if imgs else _panel({}, "no records")
     path = str(path)
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -340,6 +340,15 @@ def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
     js = json.loads((out / "results.json").read_text())
     assert js["results"]["expert"]["SynR2R-CE"]["val_unseen"]["sr"] >= 0.95
     assert len(list(out.glob("predictions_*.json"))) == 6
+    stats = json.loads((out / "stats_val_unseen_SynR2R-CE_expert.json").read_text())
+    per = json.loads((out / "per_episode_val_unseen_SynR2R-CE_expert.json").read_text())
+    recs = runs[("expert", "SynR2R-CE")][1]
+    assert set(stats) == {"distance_to_goal", "success", "spl", "oracle_success", "ndtw", "sdtw", "path_length",
+                          "episodes"} and stats["episodes"] == len(recs) == len(per)
+    assert stats["success"] == pytest.approx(np.mean([r["metrics"]["sr"] for r in recs]))
+    assert per[recs[0]["episode_id"]]["distance_to_goal"] == pytest.approx(recs[0]["metrics"]["ne"])
+    assert set(json.loads((out / "stats_val_unseen_SynREVERIE_random.json").read_text())) == {
+        "success", "spl", "rgs", "rgspl", "path_length", "episodes"}
     with pytest.raises(UserError, match="--checkpoint is required"):
         EV.main(["--config", "tiny", "--data", str(root), "--policy", "model"])
 
