@@ -11,7 +11,7 @@ planning step becomes one tile:
               and the choosable graph nodes (the chosen one filled), (d) the top-down trajectory so far (red)
               against the reference path (green), graph nodes (visited blue, ghosts orange) and this step's hops.
 Outputs: `episode_{family}_{id}.png` (the tiles stacked top to bottom) and `episode_{family}_{id}.mp4` (one tile
-per frame, opencv VideoWriter, mp4v).
+per frame, opencv VideoWriter: H.264 where the OpenCV build has the encoder, else mp4v).
 """
 from __future__ import annotations
 
@@ -272,14 +272,37 @@ def write_strip(path, tiles: list) -> Path:
     return Path(path)
 
 
+# H.264 first (plays in browsers and slides); OpenCV builds without an H.264 encoder fall back to MPEG-4 part 2
+VIDEO_CODECS = ("avc1", "mp4v")
+
+
+_WORKING_CODECS: list = []      # the codec found to work, probed once per process (a failed probe prints)
+
+
+def _video_writer(path, fps: float, size: tuple[int, int]):
+    """(opened cv2.VideoWriter, fourcc) with the first codec of VIDEO_CODECS this OpenCV build can encode."""
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)          # a missing encoder is expected here, not an error to print
+    try:
+        for code in _WORKING_CODECS or VIDEO_CODECS:
+            vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*code), float(fps), size)
+            if vw.isOpened():
+                _WORKING_CODECS[:] = [code]
+                return vw, code
+            vw.release()
+    finally:
+        log.setLogLevel(level)
+    raise OSError(f"could not open a video writer for {path} (tried {', '.join(VIDEO_CODECS)})")
+
+
 def write_video(path, tiles: list, fps: float = 1.0) -> Path:
-    """One tile per frame (padded to the largest, even sizes) as an MP4 (opencv VideoWriter, mp4v)."""
+    """One tile per frame (padded to the largest, even sizes) as an MP4 (opencv VideoWriter, H.264 where the
+    build has the encoder, else mp4v)."""
     h = max(t.shape[0] for t in tiles)
     w = max(t.shape[1] for t in tiles)
     h, w = h + h % 2, w + w % 2
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not vw.isOpened():
-        raise OSError(f"could not open a video writer for {path}")
+    vw, _ = _video_writer(path, fps, (w, h))
     try:
         for t in tiles:
             frame = np.pad(t, ((0, h - t.shape[0]), (0, w - t.shape[1]), (0, 0)), constant_values=255)
