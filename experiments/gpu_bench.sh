@@ -37,7 +37,7 @@ if on schedule; then
   S="--set data.train_houses=1 --set data.val_unseen_houses=2 --set data.test_unseen_houses=1"
   JAX_PLATFORMS=cpu python3 -m experiments.build_dataset --config "$CONFIG" $S --out data/bench --workers 16 \
     > "$OUT/build_bench.log" 2>&1 || { tail -20 "$OUT/build_bench.log"; exit 1; }
-  bench 100 schedule $S --set eval.batch_size=32 --set env.agent.solver_iterations=2 --data "data/bench/$CONFIG" \
+  bench 100 schedule $S --set eval.batch_size=32 --set env.agent.solver_iterations=2 --data data/bench \
     --policies model --quorums 1,0
 fi
 echo "script done at $(( $(date +%s) - T0 )) s"

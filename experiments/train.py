@@ -294,10 +294,11 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
     from .user_errors import check_output_dir
     check_output_dir(out)
+    latest = check_run_inputs(cfg, out, resume, evaluate, log)     # a refused run leaves no trace on disk
     if not parallel.is_main_process():
-        return _train(cfg, out, check_run_inputs(cfg, out, resume, evaluate, log), resume, evaluate, progress, log)
-    with RunDirectoryLock(out):     # before the checks: the checkpoints it reads are not changing under it
-        return _train(cfg, out, check_run_inputs(cfg, out, resume, evaluate, log), resume, evaluate, progress, log)
+        return _train(cfg, out, latest, resume, evaluate, progress, log)
+    with RunDirectoryLock(out):     # a run training here now would have made the checks above stale: refused
+        return _train(cfg, out, latest, resume, evaluate, progress, log)
 
 
 def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool, log) -> str | None:

@@ -67,28 +67,6 @@ def test_two_device_sharded_gradient_equals_single_device():
     np.testing.assert_allclose(np.array(r["g2"]), ref, rtol=1e-4, atol=1e-6)
 
 
-_TWO_HOSTS = textwrap.dedent("""
-    import json, sys, time
-    import jax, jax.numpy as jnp, numpy as np
-    from experiments import parallel
-    assert parallel.maybe_initialize_distributed()
-    mesh = parallel.make_mesh()
-    # parameter initialisation on this process's CPU, placed replicated over both processes' devices
-    x = parallel.init_on_host(lambda: jnp.arange(4.0) * 2.0, mesh)
-    y = jax.jit(lambda v: v + 1.0, out_shardings=parallel.replicated(mesh))(x)
-    local = [np.asarray(s.data).tolist() for s in y.addressable_shards]
-    # process 0 does a once-only step (1 s) while process 1 waits, polling in 0.2 s slices
-    if parallel.is_main_process():
-        time.sleep(1.0)
-        parallel.main_done("step")
-        waited = 0.0
-    else:
-        waited = parallel.wait_for_main("step", poll_s=0.2)
-    print(json.dumps({"process": jax.process_index(), "count": jax.process_count(), "devices": len(jax.devices()),
-                      "local": local, "main": parallel.is_main_process(), "waited": waited}))
-""")
-
-
 def _free_port() -> int:
     import socket
     with socket.socket() as s:
@@ -106,7 +84,7 @@ def test_two_processes_through_jax_distributed():
         env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
                    JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid))
         env.pop("XLA_FLAGS", None)
-        procs.append(subprocess.Popen([sys.executable, "-c", _TWO_HOSTS], cwd=ROOT, env=env, text=True,
+        procs.append(subprocess.Popen([sys.executable, "-m", "experiments.multihost_check"], cwd=ROOT, env=env, text=True,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE))
     outs = [p.communicate(timeout=300) for p in procs]
     for p, (out, err) in zip(procs, outs):
@@ -115,5 +93,5 @@ def test_two_processes_through_jax_distributed():
     assert [r["count"] for r in res] == [2, 2] and [r["devices"] for r in res] == [2, 2]
     assert [r["main"] for r in res] == [True, False]
     for r in res:
-        assert r["local"] == [[1.0, 3.0, 5.0, 7.0]]
+        assert r["local"] == [[1.0, 3.0, 5.0, 7.0]] and r["host_local"] == [1.0, 3.0, 5.0, 7.0]
     assert res[1]["waited"] >= 0.5 and res[0]["waited"] == 0.0
