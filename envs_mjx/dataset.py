@@ -6,12 +6,14 @@ data/NAME/
   houses/000123.json                  rooms, doors, objects, bounds, map descriptions (texts) of one house
   houses/000123.npz                   geoms, navigation graph, occupancy, visibility, pose grid of targets
   houses/000123_text.npz              the embedded map descriptions
+  houses/000123.glb                   the house's mesh, y-up (habitat frame, as the episodes), vertex colours
   houses/000123_episodes.json         (build cache) the house's sampled episodes for every role
   episodes/{family}/{split}.json.gz   VLN-CE episodes (episodes_io), family in episodes.FAMILIES
   episodes/{family}/{split}_gt.json.gz
   pictures/{family}.png               top-down picture of one example episode per family
 ```
-House files are named by the house seed (scene_id "synhouse/000123"). Every file is written atomically
+House files are named by the house seed; an episode's scene_id is the path of its house's mesh,
+"houses/000123.glb" (y-up, the episodes' frame; `write_house`). Every file is written atomically
 (temporary file + rename); `experiments.build_dataset` builds into a temporary folder and renames it.
 
 npz keys: geom_* (the Scene slot arrays), vp_xy, vp_mask, vp_room, vp_door, adjacency, vp_geodesic, occupancy,
@@ -53,14 +55,16 @@ def house_stem(seed: int) -> str:
 
 
 def seed_of(scene_id: str) -> int:
-    """House seed from a scene_id 'synhouse/000123'."""
+    """House seed from a scene_id 'houses/000123.glb' (or 'synhouse/000123', datasets built before the meshes)."""
     try:
         prefix, num = scene_id.split("/")
+        if prefix == "houses" and num.endswith(".glb"):
+            return int(num[:-4])
         if prefix != "synhouse":
             raise ValueError
         return int(num)
     except ValueError:
-        raise ValueError(f"scene_id = {scene_id!r}: expected 'synhouse/NNNNNN'") from None
+        raise ValueError(f"scene_id = {scene_id!r}: expected 'houses/NNNNNN.glb'") from None
 
 
 # ------------------------------------------------------------------------------------------- files
@@ -137,10 +141,23 @@ def write_house(root, scene: Scene, navgraph, visible, distance, grid: dict, ext
                   pose_origin=grid["origin"], pose_shape=np.asarray(grid["shape"]), pose_valid=grid["valid"],
                   map_text_index=grid["text_index"], map_semantic=grid["semantic"], map_labels=grid["labels"])
     atomic_save_npz(root / "houses" / f"{stem}.npz", arrays)
+    _write_mesh(scene, root / "houses" / f"{stem}.glb")
     meta = _scene_meta(scene)
     meta["map_texts"] = list(grid["texts"])
     meta.update(extra_meta or {})
     atomic_write_json(root / "houses" / f"{stem}.json", meta)
+
+
+def _write_mesh(scene: Scene, path: Path) -> None:
+    """The house's y-up .glb, written atomically (the scene_id of its episodes points at it)."""
+    from .export import export_scene
+    tmp = path.with_name(f".tmp-{path.stem}-{os.getpid()}.glb")
+    try:
+        export_scene(scene, tmp, include_ceiling=False)
+        _publish(str(tmp), path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 @dataclass

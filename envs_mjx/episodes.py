@@ -42,8 +42,9 @@ _RAY_EPS = 1e-4
 
 
 def house_id(seed: int) -> str:
-    """scene_id of a generated house: 'synhouse/000123'."""
-    return f"synhouse/{int(seed):06d}"
+    """scene_id of a generated house: its mesh 'houses/000123.glb', relative to the dataset folder (as VLN-CE's
+    scene_id is a .glb path relative to its scenes folder; envs_mjx.dataset writes the mesh, y-up)."""
+    return f"houses/{int(seed):06d}.glb"
 
 
 def house_partition(seeds: list[int], n_train: int, n_val_unseen: int, n_test_unseen: int) -> dict[str, list[int]]:

@@ -34,7 +34,7 @@ class EpisodeFormatError(ValueError):
 
 @dataclass
 class Episode:
-    episode_id: str
+    episode_id: int | str                             # as the file has it (R2R-CE: ints); str() for dict keys
     trajectory_id: int
     scene_id: str
     start_position: tuple[float, float, float]       # habitat frame (y up)
@@ -137,6 +137,13 @@ def _require(where, container: Any, key: str, label: str | None = None):
     return container[key]
 
 
+_CORE = {"episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "info", "goals",
+         "reference_path", "instruction"}
+# SynREVERIE's fields: written under `info` (VLN-CE's top level holds its own keys only), read from there or from
+# the top level (files written before), and kept at the top level of Episode.extra either way
+HOISTED = ("target_object_id", "target_class", "success_viewpoints", "relation_object_id")
+
+
 def parse_episode(raw: dict, index: int) -> Episode:
     """Validate one raw episode dict and convert it to an `Episode`."""
     where = f"episode #{index}"
@@ -175,13 +182,12 @@ def parse_episode(raw: dict, index: int) -> Episode:
     tokens = instr.get("instruction_tokens", [])
     if not isinstance(tokens, list) or any(isinstance(t, bool) or not isinstance(t, int) for t in tokens):
         _fail(where, "instruction.instruction_tokens", "a list of ints", tokens)
-    core = {"episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "info", "goals",
-            "reference_path", "instruction"}
-    extra = {k: v for k, v in raw.items() if k not in core}
-    extra_info = {k: v for k, v in info.items() if k != "geodesic_distance"}
+    extra = {k: v for k, v in raw.items() if k not in _CORE}
+    extra_info = {k: v for k, v in info.items() if k != "geodesic_distance" and k not in HOISTED}
+    extra.update({k: info[k] for k in HOISTED if k in info})
     if extra_info:
         extra["info"] = extra_info
-    return Episode(str(eid), traj, scene, start, rot, geo, goals, path, text, list(tokens), extra)
+    return Episode(eid, traj, scene, start, rot, geo, goals, path, text, list(tokens), extra)
 
 
 def _validate_vocab(vocab: Any, path: str) -> dict:
@@ -242,22 +248,23 @@ def read_episodes(path: str) -> tuple[list[Episode], dict]:
         raise EpisodeFormatError(f"{path}: {e}") from None
     first: dict[str, int] = {}
     for i, ep in enumerate(episodes):
-        if ep.episode_id in first:
+        key = str(ep.episode_id)              # 1 and "1" are one id: gt files and predictions key by str
+        if key in first:
             raise EpisodeFormatError(f"{path}: episode {ep.episode_id!r} (#{i}): field 'episode_id' must be unique, "
-                                     f"got the id of episode #{first[ep.episode_id]} again")
-        first[ep.episode_id] = i
+                                     f"got the id of episode #{first[key]} again")
+        first[key] = i
     return episodes, vocab
 
 
 def episode_to_dict(ep: Episode) -> dict:
+    """The VLN-CE dict of an episode: its core keys, every other field under `info` (parse_episode's inverse)."""
     extra = dict(ep.extra)
-    info = {"geodesic_distance": ep.geodesic_distance, **extra.pop("info", {})}
+    info = {"geodesic_distance": ep.geodesic_distance, **extra.pop("info", {}), **extra}
     return {
         "episode_id": ep.episode_id, "trajectory_id": ep.trajectory_id, "scene_id": ep.scene_id,
         "start_position": list(ep.start_position), "start_rotation": list(ep.start_rotation), "info": info,
         "goals": ep.goals, "reference_path": [list(p) for p in ep.reference_path],
         "instruction": {"instruction_text": ep.instruction_text, "instruction_tokens": ep.instruction_tokens},
-        **extra,
     }
 
 

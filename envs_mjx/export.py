@@ -70,8 +70,14 @@ def scene_to_trimesh(scene: Scene, include_ceiling: bool = True) -> trimesh.Trim
     return mesh
 
 
+# world (x, y, z) z-up -> habitat / glTF (x, z, -y) y-up, the frame of the VLN-CE episode files
+# (episodes_io.world_to_habitat), so a viewer or simulator loading the .glb sees the episodes' positions on it
+Z_UP_TO_Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0, 0, 1.0]])
+
+
 def export_scene(scene: Scene, path, include_ceiling: bool = True) -> Path:
-    """Write the scene mesh to `.glb` (vertex colours) or `.ply` (vertex colours and per-face labels)."""
+    """Write the scene mesh to `.glb` (vertex colours; y-up like glTF and the episode files: habitat (x, z, -y)
+    of world (x, y, z)) or `.ply` (vertex colours and per-face labels; the world frame, z-up)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".glb", ".ply"):
@@ -82,6 +88,7 @@ def export_scene(scene: Scene, path, include_ceiling: bool = True) -> Path:
         data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", include_attributes=True)
         path.write_bytes(data)
     else:
+        mesh.apply_transform(Z_UP_TO_Y_UP)
         mesh.export(path, file_type="glb")
     return path
 

@@ -359,7 +359,7 @@ def draw_examples(cfg: Config, work: Path, partition: dict) -> dict:
         rec = ds.load_house(work, ds.seed_of(ep.scene_id))
         scene, nav = ds.house_scene(rec, cfg.env.scene), ds.house_navgraph(rec)
         ref = np.array([eio.habitat_to_world(p)[:2] for p in ep.reference_path])
-        traj = np.array([eio.habitat_to_world(p)[:2] for p in gt[ep.episode_id]["locations"]])
+        traj = np.array([eio.habitat_to_world(p)[:2] for p in gt[str(ep.episode_id)]["locations"]])
         sx, sy, _ = eio.habitat_to_world(ep.start_position)
         yaw = eio.habitat_quat_to_yaw(ep.start_rotation)
         img = draw_topdown(scene, nav, agent_pose=(sx, sy, yaw), path=traj, ref_path=ref, show_occupancy=False)

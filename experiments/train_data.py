@@ -115,7 +115,7 @@ def load_train_data(cfg, split: str = "train", family: str | None = None, root=N
         raise ValueError(f"{root}: family {family!r} split {split!r} has no episodes")
     seeds = sorted({ds.seed_of(ep.scene_id) for ep in episodes})
     rows = {ds.house_stem(s): k for k, s in enumerate(seeds)}
-    house_rows = {f"synhouse/{ds.house_stem(s)}": k for k, s in enumerate(seeds)}
+    house_rows = {ep.scene_id: rows[ds.house_stem(ds.seed_of(ep.scene_id))] for ep in episodes}
 
     env = NavEnv(cfg.env)
     model_fields, gclass, gobj, gbounds, navs = [], [], [], [], []

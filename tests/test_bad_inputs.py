@@ -361,7 +361,7 @@ def _mutated(fn, index=1):
 _FURNITURE = _hab(5.0, 6.5)
 for _name, _mutate, _expected in [
         ("start_outside", lambda e: e.update(start_position=_hab(12.0, 4.0)),
-         "episode '2' (#1): field 'start_position' must be inside the house bounds"),
+         "episode 2 (#1): field 'start_position' must be inside the house bounds"),
         ("start_in_furniture", lambda e: e.update(start_position=_FURNITURE),
          "field 'start_position' must be on free space"),
         ("goal_outside", lambda e: e["goals"][0].update(position=_hab(7.0, -3.0)),
@@ -397,8 +397,8 @@ for _name, _mutate, _expected in [
     case(f"episodes_{_name}", _expected)(lambda w, tmp, _m=_mutate: _bad_split(w, tmp, _mutated(_m)))
 
 case("episodes_empty", "'episodes' is empty")(lambda w, tmp: _bad_split(w, tmp, []))
-case("episodes_duplicate_id", "episode '1' (#1): field 'episode_id' must be unique")(
-    lambda w, tmp: _bad_split(w, tmp, [GOOD[0], copy.deepcopy(GOOD[0])]))
+case("episodes_duplicate_id", "episode '1' (#1): field 'episode_id' must be unique, got the id of episode #0")(
+    lambda w, tmp: _bad_split(w, tmp, [GOOD[0], {**copy.deepcopy(GOOD[0]), "episode_id": "1"}]))
 case("episodes_through_evaluate", "field 'start_position' must be inside the house bounds")(
     lambda w, tmp: _bad_split(w, tmp, _mutated(lambda e: e.update(start_position=_hab(-4.0, 4.0))), via_cli=True))
 
@@ -525,7 +525,7 @@ def test_at_least_fifty_cases():
 def test_good_inputs_pass_the_same_checks(world, tmp_path):
     """The checks accept the good files (so the cases above fail for their one defect)."""
     eps, _, gt = ds.load_split(world["data"], R2R, "val_unseen")
-    assert [e.episode_id for e in eps] == ["1", "2"] and set(gt) == {"1", "2"}
+    assert [e.episode_id for e in eps] == [1, 2] and set(gt) == {"1", "2"}      # integer ids stay integers
     assert EV.data_root(TINY, world["data"], build=False) == world["data"]
     EV.check_dataset(world["data"], to_dict(TINY))
     st = SC.main([str(world["base"] / "predictions.json"), str(world["gt"]), "--out", str(tmp_path),

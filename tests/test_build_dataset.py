@@ -57,19 +57,20 @@ def test_files_read_back_and_splits_are_disjoint(built):
             assert eps, (fam, split)
             vocabs.append(vocab["word_list"])
             scene_ids = {e.scene_id for e in eps}
+            assert all((built / sid).is_file() and sid.endswith(".glb") for sid in scene_ids)   # y-up meshes
             if split in ("train", "val_seen"):
                 assert scene_ids <= train
             else:
                 assert scene_ids <= set(m["houses"][split]) and not scene_ids & train
-            assert set(gt) == {e.episode_id for e in eps}
+            assert set(gt) == {str(e.episode_id) for e in eps} and all(type(e.episode_id) is int for e in eps)
             pairs[split] = {(e.scene_id, *sorted(map(tuple, (e.reference_path[0], e.reference_path[-1])))) for e in eps}
             for e in eps:
                 words = [vocab["itos"][t] for t in e.instruction_tokens if t != eio.PAD_INDEX]
                 assert words == eio.split_words(e.instruction_text)
                 sx, sy, _ = eio.habitat_to_world(e.start_position)
-                np.testing.assert_allclose(eio.habitat_to_world(gt[e.episode_id]["locations"][0])[:2], (sx, sy),
+                np.testing.assert_allclose(eio.habitat_to_world(gt[str(e.episode_id)]["locations"][0])[:2], (sx, sy),
                                            atol=1e-5)
-                assert gt[e.episode_id]["actions"][-1] == eio.ACTION_STOP
+                assert gt[str(e.episode_id)]["actions"][-1] == eio.ACTION_STOP
                 if fam == "SynREVERIE":
                     assert e.extra["target_class"] and e.extra["success_viewpoints"]
                     assert e.extra["info"]["reference_viewpoints"][-1] in e.extra["success_viewpoints"]

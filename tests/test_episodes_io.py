@@ -64,6 +64,26 @@ def test_round_trip(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
 
 
+def test_extras_go_under_info_and_integer_ids_stay(tmp_path):
+    """VLN-CE's top level holds its own keys: SynREVERIE's fields are written under `info` and read back to the
+    same Episode; an older file with them at the top level reads the same; integer episode ids stay integers."""
+    ep = _tiny_episode(0)
+    ep.episode_id = 7
+    ep.extra = {"info": {"family": "reverie"}, "target_object_id": 3, "success_viewpoints": [1, 2]}
+    raw = eio.episode_to_dict(ep)
+    assert set(raw) == {"episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "info",
+                        "goals", "reference_path", "instruction"}
+    assert raw["info"]["target_object_id"] == 3 and raw["episode_id"] == 7
+    path = str(tmp_path / "r.json.gz")
+    eio.write_episodes(path, [ep], {})
+    back = eio.read_episodes(path)[0][0]
+    assert back == ep and type(back.episode_id) is int
+    old = copy.deepcopy(raw)
+    old.update(target_object_id=old["info"].pop("target_object_id"), success_viewpoints=old["info"].pop(
+        "success_viewpoints"))
+    assert eio.parse_episode(old, 0) == ep
+
+
 def test_vocab_and_tokens():
     vocab = eio.make_vocab(["Turn left.", "Stop at the sofa"])
     ids = eio.encode_instruction("turn LEFT at the fridge", vocab, length=8)

@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from envs_mjx.config import SceneConfig
+from envs_mjx import episodes_io as eio
 from envs_mjx.export import export_scene, labelled_point_cloud, scene_to_trimesh
 from envs_mjx.scene_types import (CLASS_ID, OBJECT_CLASSES, ROOM_TYPES, SEMANTIC_CLASSES, STRUCTURE_CLASSES,
                                   slot_types)
@@ -435,5 +436,10 @@ def test_export_files(export_scene_, tmp_path):
     g = export_scene(sc, tmp_path / "house.glb")
     loaded = trimesh.load(g)
     assert sum(len(x.faces) for x in loaded.geometry.values()) == len(mesh.faces)
+    # y-up like the episode files: every vertex is the habitat position (x, z, -y) of a world vertex
+    glb = np.concatenate([x.vertices for x in loaded.dump()]) if hasattr(loaded, "dump") else loaded.vertices
+    hab = np.array([eio.world_to_habitat(v) for v in mesh.vertices])
+    np.testing.assert_allclose(np.sort(glb, 0), np.sort(hab, 0), atol=1e-5)
+    assert glb[:, 1].min() > -0.2 and glb[:, 1].max() == pytest.approx(mesh.vertices[:, 2].max(), abs=1e-5)
     with pytest.raises(ValueError, match="path"):
         export_scene(sc, tmp_path / "house.obj")
