@@ -75,7 +75,7 @@ def test_extras_go_under_info_and_integer_ids_stay(tmp_path):
                         "goals", "reference_path", "instruction"}
     assert raw["info"]["target_object_id"] == 3 and raw["episode_id"] == 7
     path = str(tmp_path / "r.json.gz")
-    eio.write_episodes(path, [ep], {})
+    eio.write_episodes(path, [ep], eio.make_vocab([ep.instruction_text]))
     back = eio.read_episodes(path)[0][0]
     assert back == ep and type(back.episode_id) is int
     old = copy.deepcopy(raw)
