@@ -39,8 +39,9 @@ from .episodes import FAMILIES, SPLITS, house_id
 from .scene_types import Room, Scene, SceneObject
 from .targets import HouseTables, house_tables, stack_tables
 
-__all__ = ["DatasetError", "MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz", "write_house",
-           "load_house", "HouseRecord", "house_scene", "house_navgraph", "load_manifest", "episode_paths",
+__all__ = ["DatasetError", "MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz",
+           "write_house", "load_house", "HouseRecord", "house_scene", "house_navgraph", "load_manifest",
+           "episode_paths",
            "load_split", "load_tables", "episode_arrays", "hash_config", "seed_of", "house_geometry"]
 
 MANIFEST = "manifest.json"

@@ -48,7 +48,8 @@ from .user_errors import UserError, check_output_dir, cli_main
 
 __all__ = ["evaluate_split", "evaluate", "format_tables", "load_episodes", "data_root", "aggregate_family",
            "prepare", "Prepared", "split_sizes", "merge_sizes",
-           "write_predictions", "read_predictions", "vlnce_metrics", "write_vlnce_metrics", "load_params", "baseline_params", "make_tokenizer", "main"]
+           "write_predictions", "read_predictions", "vlnce_metrics", "write_vlnce_metrics", "load_params",
+           "baseline_params", "make_tokenizer", "main"]
 
 
 # =============================================================================================== data

@@ -31,7 +31,8 @@ from envs_mjx.dataset import atomic_write_json
 
 from .user_errors import UserError, check_input_path, check_output_dir, cli_main
 
-__all__ = ["SUCCESS_DISTANCE", "STATS_KEYS", "dtw", "dtw_batch", "episode_metrics", "read_predictions", "score", "stats", "main"]
+__all__ = ["SUCCESS_DISTANCE", "STATS_KEYS", "dtw", "dtw_batch", "episode_metrics", "read_predictions", "score",
+           "stats", "main"]
 
 SUCCESS_DISTANCE = 3.0
 STATS_KEYS = ("distance_to_goal", "success", "spl", "oracle_success", "ndtw", "sdtw", "path_length")

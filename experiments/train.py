@@ -5,8 +5,9 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
 
 - run directory (default runs/NAME), locked against a second process while a run trains in it (`.lock`):
   config.json (the full config), run.json (code version from git, command, jax / jaxlib / mujoco / numpy
-  versions, XLA_FLAGS, devices), train.jsonl (one record per logged iteration), checkpoints/ckpt_<iterations>.safetensors (atomic, the last
-  `train.keep_checkpoints` kept), pretrained/ (the last pretraining checkpoint), loss_curves.png,
+  versions, XLA_FLAGS, devices), train.jsonl (one record per logged iteration),
+  checkpoints/ckpt_<iterations>.safetensors (atomic, the last `train.keep_checkpoints` kept), pretrained/
+  (the last pretraining checkpoint), loss_curves.png,
   summary.json (timings: iterations/s and agent planning steps/s per phase; a resumed run's also keeps the
   earlier processes' under 'earlier') and eval.md;
 - iterations are counted globally: pretraining 0 .. P-1, fine-tuning P .. P+F-1; a checkpoint named N holds the
@@ -14,15 +15,15 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
   at the end of pretraining and at the end; a phase cut short by its wall-clock budget (`train.pretrain_seconds`,
   `train.finetune_seconds`) ends with a checkpoint under the phase-end name that records `iterations_run` (of
   that phase);
-- `--resume` continues from the newest intact checkpoint (a damaged newer one is reported and skipped), after
-  checking its config, before the dataset is built or anything compiles; the state, data and mini-batch draws are pure
+- `--resume` continues from the newest intact checkpoint (a damaged newer one is reported and skipped), its
+  config checked before the dataset is built or anything compiles; the state, data and mini-batch draws are pure
   functions of it, so the resumed run computes exactly the losses the uninterrupted run would (a SIGKILL loses
   at most the iterations since that checkpoint). Without `--resume` an existing run directory with checkpoints
   is an error, never silently overwritten;
 - a bad config key or value (types and ranges, experiments.configs.checks), an unusable or busy run directory,
   an existing run directory or a resume config mismatch exit with status 2 and a one-line message before any
-  compilation; a non-finite loss or gradient stops the run with a message naming the iteration and the loss terms (exit
-  status 3); the compiled step has already refused the update and no checkpoint is written after it, so the
+  compilation; a non-finite loss or gradient stops the run with a message naming the iteration and the loss
+  terms (exit status 3); the compiled step has already refused the update and no checkpoint is written after it, so the
   last checkpoint is the last good state;
 - with several devices the mini-batch is sharded over all of them (`experiments.parallel`), multi-host when
   the coordinator variables are set: process 0 alone builds the dataset, writes the log, checkpoints and
@@ -273,7 +274,7 @@ def check_run_inputs(cfg, out: Path, resume: bool, evaluate: bool, log=print) ->
     return latest
 
 
-def run_json(cfg, resumed_from) -> dict:
+def run_json(resumed_from) -> dict:
     """run.json: code version, command, library versions (jax, jaxlib, mujoco, numpy), XLA_FLAGS, devices."""
     import jaxlib
     import mujoco
@@ -292,8 +293,6 @@ def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | No
     parallel.maybe_initialize_distributed()
     evaluate = cfg.train.evaluate if evaluate is None else evaluate
     out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
-    from .user_errors import check_output_dir
-    check_output_dir(out)
     latest = check_run_inputs(cfg, out, resume, evaluate, log)     # a refused run leaves no trace on disk
     if not parallel.is_main_process():
         return _train(cfg, out, latest, resume, evaluate, progress, log)
@@ -353,7 +352,7 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
         phase = "finetune"
     if main_proc:   # after the resume check: a refused resume leaves the run directory as it was
         _write_json(out / "config.json", to_dict(cfg))
-        _write_json(out / "run.json", run_json(cfg, latest))
+        _write_json(out / "run.json", run_json(latest))
     state = place(state)
 
     jsonl = JsonlLog(out / "train.jsonl", truncate_after=step if latest is not None else None) if main_proc \

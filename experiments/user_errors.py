@@ -25,8 +25,8 @@ class UserError(ValueError):
     """An input that names something that is not there or not usable (a path, an episode id, a policy)."""
 
 
-USER_ERRORS = (UserError, ConfigError, CheckpointError, EpisodeFormatError, DatasetError, FileNotFoundError, FileExistsError,
-               NotADirectoryError, IsADirectoryError, PermissionError)
+USER_ERRORS = (UserError, ConfigError, CheckpointError, EpisodeFormatError, DatasetError, FileNotFoundError,
+               FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError)
 
 
 def one_line(err: BaseException) -> str:

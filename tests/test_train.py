@@ -207,7 +207,8 @@ def test_reference_run_completes_with_finite_losses(runs):
     # run directory contents
     cfg = json.loads((ref / "config.json").read_text())
     assert cfg["name"] == "tiny" and cfg["train"]["pretrain_iters"] == P_ITERS
-    assert json.loads((ref / "run.json").read_text())["code_version"]
+    run_json = json.loads((ref / "run.json").read_text())
+    assert run_json["code_version"] and {"jax", "jaxlib", "mujoco", "numpy", "xla_flags"} <= set(run_json)
     import cv2
     img = cv2.imread(str(ref / "loss_curves.png"))
     assert img is not None and img.shape[0] > 100

@@ -53,17 +53,20 @@ RULES: dict[str, _Rule] = {
     # evaluation
     "eval.batch_size": _at_least(1), "eval.max_steps_r2r": _at_least(1), "eval.max_steps_rxr": _at_least(1),
     "eval.max_steps_reverie": _at_least(1), "eval.grounding_radius": _positive(),
-    "eval.bootstrap_samples": _at_least(1), "eval.random_stop_prob": _unit(), "eval.random_min_distance": _at_least(0.0),
+    "eval.bootstrap_samples": _at_least(1), "eval.random_stop_prob": _unit(),
+    "eval.random_min_distance": _at_least(0.0),
     "eval.plan_quorum": _unit(),
     # data: every split needs houses and episodes (an empty split is refused before anything is built)
     "data.train_houses": _at_least(1), "data.val_unseen_houses": _at_least(1), "data.test_unseen_houses": _at_least(1),
-    "data.r2r_paths_train": _at_least(1), "data.r2r_paths_val_seen": _at_least(1), "data.r2r_paths_unseen": _at_least(1),
+    "data.r2r_paths_train": _at_least(1), "data.r2r_paths_val_seen": _at_least(1),
+    "data.r2r_paths_unseen": _at_least(1),
     "data.r2r_instructions_per_path": _at_least(1), "data.rxr_paths_train": _at_least(1),
     "data.rxr_paths_val_seen": _at_least(1), "data.rxr_paths_unseen": _at_least(1),
     "data.rxr_instructions_per_path": _at_least(1), "data.reverie_targets_train": _at_least(1),
     "data.reverie_targets_val_seen": _at_least(1), "data.reverie_targets_unseen": _at_least(1),
     "data.reverie_starts_per_target": _at_least(1), "data.r2r_min_hops": _at_least(1),
-    "data.r2r_min_geodesic": _at_least(0.0), "data.rxr_min_length": _at_least(0.0), "data.rxr_min_detour": _at_least(1.0),
+    "data.r2r_min_geodesic": _at_least(0.0), "data.rxr_min_length": _at_least(0.0),
+    "data.rxr_min_detour": _at_least(1.0),
     "data.reverie_min_hops": _at_least(1), "data.reverie_visible_distance": _positive(),
     "data.pose_spacing": _positive(), "data.pose_headings": _at_least(1), "data.map_raster_resolution": _positive(),
     "data.semantic_pool": _at_least(1), "data.text_batch": _at_least(1), "data.text_max_len": _at_least(8),
@@ -72,7 +75,8 @@ RULES: dict[str, _Rule] = {
     # environment
     "env.success_distance": _positive(), "env.max_episode_steps": _at_least(1),
     "env.scene.min_rooms": _at_least(1), "env.scene.room_min_size": _positive(), "env.scene.wall_height": _positive(),
-    "env.scene.wall_thickness": _positive(), "env.scene.door_width": _positive(), "env.scene.max_viewpoints": _at_least(2),
+    "env.scene.wall_thickness": _positive(), "env.scene.door_width": _positive(),
+    "env.scene.max_viewpoints": _at_least(2),
     "env.scene.max_objects": _at_least(1), "env.scene.viewpoint_spacing": _positive(),
     "env.scene.grid_resolution": _positive(), "env.scene.extra_door_prob": _unit(),
     "env.scene.max_edge_length": _positive(), "env.scene.door_height": _positive(),
@@ -87,13 +91,15 @@ RULES: dict[str, _Rule] = {
     "env.render.min_depth": _at_least(0.0),
     # model
     "model.d_model": _at_least(1), "model.n_heads": _at_least(1), "model.dropout": _unit(False),
-    "model.bev_size": _at_least(1), "model.bev_cell": _positive(), "model.hfov_deg": ((lambda v: 0 < v < 180), "in (0, 180)"),
+    "model.bev_size": _at_least(1), "model.bev_cell": _positive(),
+    "model.hfov_deg": ((lambda v: 0 < v < 180), "in (0, 180)"),
     "model.depth_norm_max": _positive(), "model.backbone_blocks": _at_least(1), "model.depth_bins": _at_least(1),
     "model.depth_min": _at_least(0.0), "model.deform_points": _at_least(1), "model.ffn_dim": _at_least(1),
     "model.num_object_queries": _at_least(1), "model.num_object_classes": _at_least(1),
     "model.map_latent_dim": _at_least(1), "model.waypoint_upsample": ((lambda v: v >= 1 and v & (v - 1) == 0),
                                                                       "a power of 2 (1, 2, 4, ...)"),
-    "model.waypoint_head_hidden": _at_least(1), "model.num_waypoints": _at_least(1), "model.waypoint_sigma": _positive(),
+    "model.waypoint_head_hidden": _at_least(1), "model.num_waypoints": _at_least(1),
+    "model.waypoint_sigma": _positive(),
     "model.waypoint_nms_radius": _at_least(0.0), "model.num_scene_queries": _at_least(1),
     "model.text_hidden": _at_least(1), "model.text_heads": _at_least(1), "model.text_layers": _at_least(1),
     "model.text_intermediate": _at_least(1), "model.text_max_positions": _at_least(8),
@@ -160,7 +166,8 @@ def check_config(cfg) -> None:
     for num, den in DIVIDES:
         if num in values and den in values and values[num] % values[den]:
             raise ConfigError(f"config key {num!r} = {values[num]} must be a multiple of {den!r} = {values[den]}")
-    if "train.task_mlm" in values and values["train.task_mlm"] + values["train.task_sap"] + values["train.task_og"] <= 0:
+    tasks = [values.get(f"train.task_{t}", 1.0) for t in ("mlm", "sap", "og")]
+    if sum(tasks) <= 0:
         raise ConfigError("config keys 'train.task_mlm', 'train.task_sap', 'train.task_og': expected at least one "
                           "positive task weight, got all 0")
     split = values.get("eval.split")
