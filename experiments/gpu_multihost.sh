@@ -15,4 +15,4 @@ for i in 0 1; do
     timeout 300 python3 -m experiments.multihost_check > "$OUT/multihost_$i.json" 2> "$OUT/multihost_$i.log" &
 done
 wait
-for i in 0 1; do echo "process $i: $(cat "$OUT/multihost_$i.json")"; tail -3 "$OUT/multihost_$i.log" | drop_warp_noise; done
+for i in 0 1; do echo "process $i: $(tail -1 "$OUT/multihost_$i.json")"; tail -3 "$OUT/multihost_$i.log" | drop_warp_noise; done

@@ -139,10 +139,19 @@ def _client():
     return distributed.global_state.client
 
 
+_ROUNDS: dict[str, int] = {}     # how often each step name was used: every process counts the same sequence
+
+
+def _key(name: str) -> str:
+    """A fresh store key per use of `name` (a process that trains twice, as ablate does, waits twice)."""
+    _ROUNDS[name] = _ROUNDS.get(name, 0) + 1
+    return f"p3nav/{name}/{_ROUNDS[name]}"
+
+
 def main_done(name: str) -> None:
     """Process 0 tells the others that the once-only step `name` has finished (no-op with one process)."""
     if jax.process_count() > 1 and is_main_process():
-        _client().key_value_set(f"p3nav/{name}", "done")
+        _client().key_value_set(_key(name), "done")
 
 
 def wait_for_main(name: str, poll_s: float = 60.0) -> float:
@@ -151,10 +160,10 @@ def wait_for_main(name: str, poll_s: float = 60.0) -> float:
     t0 = time.perf_counter()
     if jax.process_count() == 1 or is_main_process():
         return 0.0
-    client = _client()
+    client, key = _client(), _key(name)
     while True:
         try:
-            client.blocking_key_value_get(f"p3nav/{name}", int(poll_s * 1000))
+            client.blocking_key_value_get(key, int(poll_s * 1000))
             return time.perf_counter() - t0
         except Exception as e:      # jaxlib's runtime error; only a deadline means "not yet"
             if "DEADLINE" not in str(e).upper() and "timed out" not in str(e).lower():

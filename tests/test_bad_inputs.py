@@ -437,6 +437,20 @@ def _(w, tmp):
     return msg
 
 
+@case("build_empty_split", "SynR2R-CE train: no episodes in its 1 house(s) (seeds [0])")
+def _(w, tmp):
+    """A house that yields no episodes for a split: the build stops before any episode file is written (the
+    dataset folder is only renamed into place after this step)."""
+    from envs_mjx.episodes import FAMILIES
+    roles = {"seen": ("train", "val_seen"), "val_unseen": ("val_unseen",), "test_unseen": ("test_unseen",)}
+    cache = {role: {fam: {sp: [] for sp in splits} for fam in FAMILIES} for role, splits in roles.items()}
+    ds.atomic_write_json(tmp / "houses" / "000000_episodes.json", cache)
+    msg = _raises(ds.DatasetError, BD.assemble_episodes, TINY, tmp, {"train": [0], "val_unseen": [0],
+                                                                    "test_unseen": [0]})
+    assert not (tmp / "episodes").exists()
+    return msg
+
+
 @case("build_workers_zero", "--workers must be >= 1, got 0")
 def _(w, tmp):
     return _cli(BD.main, ["--config", "tiny", "--out", str(tmp / "data"), "--workers", "0"])
