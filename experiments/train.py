@@ -540,9 +540,9 @@ def main(argv=None) -> int:
     except NonFiniteLoss as e:
         print(f"error: {e}", file=sys.stderr)
         return _exit_now(3)
-    except USER_ERRORS as e:
+    except USER_ERRORS as e:     # raised before any background compile starts: a plain return
         print(f"error: {one_line(e)}", file=sys.stderr)
-        return _exit_now(2)
+        return 2
     return 0
 
 
