@@ -32,7 +32,10 @@ USER_ERRORS = (UserError, ConfigError, CheckpointError, EpisodeFormatError, Data
 def one_line(err: BaseException) -> str:
     """The message of `err` on one line (multi-line messages, e.g. a config diff, joined with '; ')."""
     parts = [p.strip() for p in str(err).splitlines() if p.strip()]
-    return "; ".join(parts) or type(err).__name__
+    out = ""
+    for p in parts:       # "differ:\n  a\n  b" -> "differ: a; b"
+        out += p if not out else (" " if out.endswith(":") else "; ") + p
+    return out or type(err).__name__
 
 
 def cli_main(main: Callable, argv=None) -> int:
