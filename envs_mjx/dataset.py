@@ -6,12 +6,14 @@ data/NAME/
   houses/000123.json                  rooms, doors, objects, bounds, map descriptions (texts) of one house
   houses/000123.npz                   geoms, navigation graph, occupancy, visibility, pose grid of targets
   houses/000123_text.npz              the embedded map descriptions
+  houses/000123.glb                   the house's mesh, y-up (habitat frame, as the episodes), vertex colours
   houses/000123_episodes.json         (build cache) the house's sampled episodes for every role
   episodes/{family}/{split}.json.gz   VLN-CE episodes (episodes_io), family in episodes.FAMILIES
   episodes/{family}/{split}_gt.json.gz
   pictures/{family}.png               top-down picture of one example episode per family
 ```
-House files are named by the house seed (scene_id "synhouse/000123"). Every file is written atomically
+House files are named by the house seed; an episode's scene_id is the path of its house's mesh,
+"houses/000123.glb" (y-up, the episodes' frame; `write_house`). Every file is written atomically
 (temporary file + rename); `experiments.build_dataset` builds into a temporary folder and renames it.
 
 npz keys: geom_* (the Scene slot arrays), vp_xy, vp_mask, vp_room, vp_door, adjacency, vp_geodesic, occupancy,
@@ -21,6 +23,7 @@ map_text_latents (U, C_m) float16, the embedded map descriptions (`template_text
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -31,15 +34,21 @@ from pathlib import Path
 import numpy as np
 
 from . import episodes_io as eio
+from .episode_checks import HouseGeometry, check_episodes
 from .episodes import FAMILIES, SPLITS, house_id
 from .scene_types import Room, Scene, SceneObject
 from .targets import HouseTables, house_tables, stack_tables
 
-__all__ = ["MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz", "write_house",
-           "load_house", "HouseRecord", "house_scene", "house_navgraph", "load_manifest", "episode_paths",
-           "load_split", "load_tables", "episode_arrays", "hash_config", "seed_of"]
+__all__ = ["DatasetError", "MANIFEST", "house_stem", "atomic_write_bytes", "atomic_write_json", "atomic_save_npz",
+           "write_house", "load_house", "HouseRecord", "house_scene", "house_navgraph", "load_manifest",
+           "episode_paths",
+           "load_split", "load_tables", "episode_arrays", "hash_config", "seed_of", "house_geometry"]
 
 MANIFEST = "manifest.json"
+
+
+class DatasetError(ValueError):
+    """A dataset folder that is missing, of other settings than asked for, or would be built empty."""
 
 
 def house_stem(seed: int) -> str:
@@ -47,14 +56,16 @@ def house_stem(seed: int) -> str:
 
 
 def seed_of(scene_id: str) -> int:
-    """House seed from a scene_id 'synhouse/000123'."""
+    """House seed from a scene_id 'houses/000123.glb' (or 'synhouse/000123', datasets built before the meshes)."""
     try:
         prefix, num = scene_id.split("/")
+        if prefix == "houses" and num.endswith(".glb"):
+            return int(num[:-4])
         if prefix != "synhouse":
             raise ValueError
         return int(num)
     except ValueError:
-        raise ValueError(f"scene_id = {scene_id!r}: expected 'synhouse/NNNNNN'") from None
+        raise ValueError(f"scene_id = {scene_id!r}: expected 'houses/NNNNNN.glb'") from None
 
 
 # ------------------------------------------------------------------------------------------- files
@@ -131,10 +142,23 @@ def write_house(root, scene: Scene, navgraph, visible, distance, grid: dict, ext
                   pose_origin=grid["origin"], pose_shape=np.asarray(grid["shape"]), pose_valid=grid["valid"],
                   map_text_index=grid["text_index"], map_semantic=grid["semantic"], map_labels=grid["labels"])
     atomic_save_npz(root / "houses" / f"{stem}.npz", arrays)
+    _write_mesh(scene, root / "houses" / f"{stem}.glb")
     meta = _scene_meta(scene)
     meta["map_texts"] = list(grid["texts"])
     meta.update(extra_meta or {})
     atomic_write_json(root / "houses" / f"{stem}.json", meta)
+
+
+def _write_mesh(scene: Scene, path: Path) -> None:
+    """The house's y-up .glb, written atomically (the scene_id of its episodes points at it)."""
+    from .export import export_scene
+    tmp = path.with_name(f".tmp-{path.stem}-{os.getpid()}.glb")
+    try:
+        export_scene(scene, tmp, include_ceiling=False)
+        _publish(str(tmp), path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 @dataclass
@@ -199,11 +223,34 @@ def episode_paths(root, family: str, split: str) -> tuple[Path, Path]:
     return d / f"{split}.json.gz", d / f"{split}_gt.json.gz"
 
 
-def load_split(root, family: str, split: str):
-    """(episodes, instruction_vocab, gt) of one family and split (validated by episodes_io)."""
+def load_split(root, family: str, split: str, check: bool = True):
+    """(episodes, instruction_vocab, gt) of one family and split, validated by episodes_io (format) and, when
+    `check`, against the dataset's houses (episode_checks: positions, geodesics, viewpoint ids)."""
     ep_path, gt_path = episode_paths(root, family, split)
     episodes, vocab = eio.read_episodes(str(ep_path))
+    if check:
+        check_episodes(episodes, lambda scene_id: house_geometry(root, seed_of(scene_id)), str(ep_path))
     return episodes, vocab, eio.read_gt(str(gt_path))
+
+
+def house_geometry(root, seed: int) -> HouseGeometry:
+    """What episode_checks needs of a stored house (read once per file version)."""
+    stem = Path(root) / "houses" / house_stem(seed)
+    meta_path, npz_path = stem.with_suffix(".json"), stem.with_suffix(".npz")
+    if not meta_path.is_file() or not npz_path.is_file():
+        raise FileNotFoundError(f"{meta_path}: house {house_id(seed)} is not in this dataset")
+    return _house_geometry(str(meta_path.resolve()), str(npz_path.resolve()), meta_path.stat().st_mtime_ns,
+                           npz_path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _house_geometry(meta_path: str, npz_path: str, *_mtimes) -> HouseGeometry:
+    meta = json.loads(Path(meta_path).read_text())
+    with np.load(npz_path) as z:      # lazy: only these arrays are read
+        a = {k: z[k] for k in ("occupancy", "occ_origin", "occ_resolution", "vp_xy", "vp_mask", "vp_geodesic")}
+    return HouseGeometry(tuple(meta["bounds"]), a["occupancy"], np.asarray(a["occ_origin"], np.float64),
+                         float(a["occ_resolution"]), np.asarray(a["vp_xy"], np.float64), a["vp_mask"].astype(bool),
+                         a["vp_geodesic"], len(meta["objects"]))
 
 
 # ------------------------------------------------------------------------------------------- arrays

@@ -2,8 +2,9 @@
 
 `{split}.json.gz`: {"episodes": [...], "instruction_vocab": {...}} and `{split}_gt.json.gz`:
 {episode_id: {"locations", "forward_steps", "actions"}}, field for field as docs/reference.md lists.
-The reader validates every episode and names the episode and field of the first problem it finds, so a
-malformed file fails at load time, not in the middle of training.
+The reader validates every episode (and that the list is non-empty with unique ids) and names the episode and
+field of the first problem it finds, so a malformed file fails at load time, not in the middle of training;
+`episode_checks` adds the checks against the houses.
 
 Coordinates: VLN-CE (habitat) is y-up with the agent looking along -z; our houses are z-up with yaw
 counter-clockwise from +x. `habitat_to_world` / `world_to_habitat` convert positions (x, y, z)_hab =
@@ -33,7 +34,7 @@ class EpisodeFormatError(ValueError):
 
 @dataclass
 class Episode:
-    episode_id: str
+    episode_id: int | str                             # as the file has it (R2R-CE: ints); str() for dict keys
     trajectory_id: int
     scene_id: str
     start_position: tuple[float, float, float]       # habitat frame (y up)
@@ -112,6 +113,20 @@ def _vector(where, key, v, n) -> tuple[float, ...]:
     return tuple(_number(where, f"{key}[{i}]", x) for i, x in enumerate(v))
 
 
+def points(where, key, v) -> np.ndarray:
+    """(T, 3) float64 of a non-empty list of [x, y, z] numbers; the error names the first bad point. One NumPy
+    conversion when the list is well-formed (the common case: gt files hold ~70k points)."""
+    if not isinstance(v, list) or not v:
+        _fail(where, key, "a non-empty list of [x, y, z]", v)
+    try:
+        arr = np.array(v)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is not None and arr.dtype.kind in "if" and arr.ndim == 2 and arr.shape[1] == 3 and np.isfinite(arr).all():
+        return arr.astype(np.float64)
+    return np.asarray([_vector(where, f"{key}[{i}]", p, 3) for i, p in enumerate(v)], np.float64)
+
+
 def _require(where, container: Any, key: str, label: str | None = None):
     """container[key], or an error naming the dotted field `label` (default: key)."""
     label = label or key
@@ -120,6 +135,13 @@ def _require(where, container: Any, key: str, label: str | None = None):
     if key not in container:
         raise EpisodeFormatError(f"{where}: missing field {label!r}")
     return container[key]
+
+
+_CORE = {"episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "info", "goals",
+         "reference_path", "instruction"}
+# SynREVERIE's fields: written under `info` (VLN-CE's top level holds its own keys only), read from there or from
+# the top level (files written before), and kept at the top level of Episode.extra either way
+HOISTED = ("target_object_id", "target_class", "success_viewpoints", "relation_object_id")
 
 
 def parse_episode(raw: dict, index: int) -> Episode:
@@ -160,13 +182,12 @@ def parse_episode(raw: dict, index: int) -> Episode:
     tokens = instr.get("instruction_tokens", [])
     if not isinstance(tokens, list) or any(isinstance(t, bool) or not isinstance(t, int) for t in tokens):
         _fail(where, "instruction.instruction_tokens", "a list of ints", tokens)
-    core = {"episode_id", "trajectory_id", "scene_id", "start_position", "start_rotation", "info", "goals",
-            "reference_path", "instruction"}
-    extra = {k: v for k, v in raw.items() if k not in core}
-    extra_info = {k: v for k, v in info.items() if k != "geodesic_distance"}
+    extra = {k: v for k, v in raw.items() if k not in _CORE}
+    extra_info = {k: v for k, v in info.items() if k != "geodesic_distance" and k not in HOISTED}
+    extra.update({k: info[k] for k in HOISTED if k in info})
     if extra_info:
         extra["info"] = extra_info
-    return Episode(str(eid), traj, scene, start, rot, geo, goals, path, text, list(tokens), extra)
+    return Episode(eid, traj, scene, start, rot, geo, goals, path, text, list(tokens), extra)
 
 
 def _validate_vocab(vocab: Any, path: str) -> dict:
@@ -218,23 +239,32 @@ def read_episodes(path: str) -> tuple[list[Episode], dict]:
         raise EpisodeFormatError(f"{path}: top level must be an object with an 'episodes' list")
     if not isinstance(data["episodes"], list):
         raise EpisodeFormatError(f"{path}: 'episodes' must be a list")
+    if not data["episodes"]:
+        raise EpisodeFormatError(f"{path}: 'episodes' is empty (a split needs at least one episode)")
     vocab = _validate_vocab(data["instruction_vocab"], path) if "instruction_vocab" in data else {}
     try:
         episodes = [parse_episode(e, i) for i, e in enumerate(data["episodes"])]
     except EpisodeFormatError as e:
         raise EpisodeFormatError(f"{path}: {e}") from None
+    first: dict[str, int] = {}
+    for i, ep in enumerate(episodes):
+        key = str(ep.episode_id)              # 1 and "1" are one id: gt files and predictions key by str
+        if key in first:
+            raise EpisodeFormatError(f"{path}: episode {ep.episode_id!r} (#{i}): field 'episode_id' must be unique, "
+                                     f"got the id of episode #{first[key]} again")
+        first[key] = i
     return episodes, vocab
 
 
 def episode_to_dict(ep: Episode) -> dict:
+    """The VLN-CE dict of an episode: its core keys, every other field under `info` (parse_episode's inverse)."""
     extra = dict(ep.extra)
-    info = {"geodesic_distance": ep.geodesic_distance, **extra.pop("info", {})}
+    info = {"geodesic_distance": ep.geodesic_distance, **extra.pop("info", {}), **extra}
     return {
         "episode_id": ep.episode_id, "trajectory_id": ep.trajectory_id, "scene_id": ep.scene_id,
         "start_position": list(ep.start_position), "start_rotation": list(ep.start_rotation), "info": info,
         "goals": ep.goals, "reference_path": [list(p) for p in ep.reference_path],
         "instruction": {"instruction_text": ep.instruction_text, "instruction_tokens": ep.instruction_tokens},
-        **extra,
     }
 
 
@@ -253,10 +283,7 @@ def read_gt(path: str) -> dict[str, dict]:
         for key in ("locations", "forward_steps", "actions"):
             if not isinstance(rec, dict) or key not in rec:
                 raise EpisodeFormatError(f"{where}: missing field {key!r}")
-        locs = rec["locations"]
-        if not isinstance(locs, list) or not locs:
-            _fail(where, "locations", "a non-empty list of [x, y, z]", locs)
-        locs = np.asarray([_vector(where, f"locations[{i}]", p, 3) for i, p in enumerate(locs)], np.float64)
+        locs = points(where, "locations", rec["locations"])
         actions = rec["actions"]
         if not isinstance(actions, list) or any(a not in (0, 1, 2, 3) or isinstance(a, bool) for a in actions):
             _fail(where, "actions", "a list of ints in {0 stop, 1 forward, 2 left, 3 right}", actions)

@@ -6,7 +6,10 @@ policy, bounded planning steps, metrics inside jit); the host aggregates them (`
 95 % percentile bootstrap intervals over episodes for SR and SPL) and prints the paper's tables
 (`experiments.tables`): SynREVERIE as Table 1 (SR, SPL, RGS, RGSPL), SynR2R-CE and SynRxR-CE as Table 2
 (NE, OSR, SR, SPL | NE, SR, SPL, nDTW, SDTW). Outputs in `--out` (default runs/NAME/eval/SPLIT):
-`results.json`, `tables.md`, and one VLN-CE-style prediction file per family and policy
+`results.json`, `tables.md`, per family and policy the per-episode metrics (`per_episode_{split}_{family}_{policy}
+.json`) and their means (`stats_{split}_{family}_{policy}.json`) under VLN-CE's names (distance_to_goal, success,
+spl, oracle_success, ndtw, sdtw, path_length; REVERIE: success, spl, rgs, rgspl, path_length), and one VLN-CE-style
+prediction file per family and policy, which `experiments.score` scores against a gt file
 (`predictions_{split}_{family}_{policy}.json`: {episode_id: [{"position": [x, y, z], "heading": h, "stop": bool}, ...]},
 one entry per recorded pose, habitat frame (y up) as the episode files, heading = habitat rotation about +y).
 
@@ -20,6 +23,7 @@ import argparse
 import functools
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple
@@ -40,26 +44,44 @@ from . import eval_policies as EP
 from . import rollout as R
 from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
+from .user_errors import UserError, check_output_dir, cli_main
 
 __all__ = ["evaluate_split", "evaluate", "format_tables", "load_episodes", "data_root", "aggregate_family",
            "prepare", "Prepared", "split_sizes", "merge_sizes",
-           "write_predictions", "read_predictions", "load_params", "baseline_params", "make_tokenizer", "main"]
+           "write_predictions", "read_predictions", "vlnce_metrics", "write_vlnce_metrics", "load_params",
+           "baseline_params", "make_tokenizer", "main"]
 
 
 # =============================================================================================== data
 def data_root(cfg, root=None, build: bool = True) -> Path:
-    """The dataset folder of cfg: `root` itself when it holds a manifest, else {root or train.data_root}/{name}.
-    An existing dataset is used as it is (evaluation must see the data the model was trained on, even when the
-    generator's sources changed since); a missing one is built by experiments.build_dataset when `build`."""
-    if root is not None and (Path(root) / ds.MANIFEST).is_file():
-        return Path(root)
-    parent = Path(root) if root is not None else Path(getattr(getattr(cfg, "train", None), "data_root", "data"))
-    final = parent / cfg.name
-    if (final / ds.MANIFEST).is_file() or not build:
-        ds.load_manifest(final)                   # FileNotFoundError with a hint when missing
+    """The dataset folder of cfg: `root` itself when it holds a manifest, else {root or train.data_root}/
+    {build_dataset.dataset_name(cfg)}. An existing dataset is used as it is (evaluation must see the data the model
+    was trained on, even when the generator's sources changed since); a missing one is built by
+    experiments.build_dataset when `build`, else FileNotFoundError. A `root` that does not exist is an error
+    whatever `build` says (a typo must not grow a dataset)."""
+    from .build_dataset import build as build_dataset, dataset_dir
+    if root is not None:
+        if not Path(root).is_dir():
+            raise FileNotFoundError(f"--data {root}: no such folder")
+        if (Path(root) / ds.MANIFEST).is_file():
+            return Path(root)
+    final = dataset_dir(cfg, root)
+    if (final / ds.MANIFEST).is_file():
         return final
-    from .build_dataset import build as build_dataset
-    return Path(build_dataset(cfg, out_root=parent, progress=True))
+    if not build:
+        where = f"{root} holds no manifest.json and no dataset {final.name}/" if root is not None else f"no {final}"
+        raise FileNotFoundError(f"dataset: {where} (build it with python -m experiments.build_dataset --config "
+                                f"{cfg.name} [the same --set], or pass --build-data)")
+    return Path(build_dataset(cfg, out_root=final.parent, progress=True))
+
+
+def check_dataset(root: Path, checkpoint_config: dict) -> None:
+    """DatasetError unless the dataset in `root` was built with the data settings of the checkpoint's config."""
+    from .build_dataset import dataset_differences
+    diffs = dataset_differences(root, checkpoint_config)
+    if diffs:
+        raise ds.DatasetError(f"dataset {root} was not built with the checkpoint's data settings ({len(diffs)} "
+                              f"field(s) differ): " + "; ".join(diffs[:5]) + (" ..." if len(diffs) > 5 else ""))
 
 
 class _Houses:
@@ -200,8 +222,15 @@ def load_params(cfg, checkpoint) -> tuple[Any, dict]:
     config must equal cfg.model (p3nav_jax.checkpoint raises naming every differing field)."""
     from p3nav_jax.checkpoint import load_checkpoint
     from .configs import to_dict
+    from p3nav_jax.checkpoint import latest_intact_checkpoint
+    if Path(checkpoint).is_dir():
+        found = latest_intact_checkpoint(checkpoint, warn=lambda m: print(m, file=sys.stderr))
+        if found is None:
+            raise FileNotFoundError(f"--checkpoint {checkpoint}: no intact checkpoint (ckpt_<step>.safetensors) in "
+                                    f"this folder")
+        checkpoint = found
     ck = load_checkpoint(checkpoint, expected_config=to_dict(cfg), compare=("model",))
-    return ck["params"], {"path": ck["path"], "step": ck["step"]}
+    return ck["params"], {"path": ck["path"], "step": ck["step"], "config": ck["config"]}
 
 
 # =============================================================================================== metrics
@@ -341,7 +370,8 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
         by_id = {e.episode_id: e for e in episodes}
         missing = [i for i in wanted if i not in by_id]
         if missing:
-            raise ValueError(f"{fam} {split}: no episode(s) {missing}")
+            raise UserError(f"{fam} {split}: no episode(s) {missing} (episode ids of the split: "
+                            f"{', '.join(list(by_id)[:5])}{' ...' if len(by_id) > 5 else ''})")
         episodes = [by_id[i] for i in wanted]
     if not episodes:
         raise ValueError(f"{fam} {split}: no episodes")
@@ -422,6 +452,30 @@ def write_predictions(path, records: list[dict]) -> None:
     ds.atomic_write_json(path, out)
 
 
+# our per-episode metric names -> VLN-CE's (habitat-lab's VLN measures); REVERIE's grounding metrics keep theirs
+VLNCE_NAMES = {"ne": "distance_to_goal", "sr": "success", "spl": "spl", "osr": "oracle_success", "ndtw": "ndtw",
+               "sdtw": "sdtw", "path_length": "path_length", "rgs": "rgs", "rgspl": "rgspl"}
+
+
+def vlnce_metrics(records: list[dict]) -> dict[str, dict]:
+    """{episode_id: {VLN-CE metric name: value}} of evaluation records."""
+    return {str(r["episode_id"]): {VLNCE_NAMES[k]: float(v) for k, v in r["metrics"].items() if k in VLNCE_NAMES}
+            for r in records}
+
+
+def write_vlnce_metrics(out_dir, stem: str, records: list[dict]) -> tuple[Path, Path]:
+    """per_episode_{stem}.json ({episode_id: metrics}) and stats_{stem}.json (the means under VLN-CE's keys and
+    "episodes"), as VLN-CE's evaluation writes them -> the two paths."""
+    per = vlnce_metrics(records)
+    keys = list(next(iter(per.values()))) if per else []
+    stats = {k: float(np.mean([m[k] for m in per.values()])) for k in keys}
+    stats["episodes"] = len(per)
+    paths = Path(out_dir) / f"per_episode_{stem}.json", Path(out_dir) / f"stats_{stem}.json"
+    ds.atomic_write_json(paths[0], per, indent=1)
+    ds.atomic_write_json(paths[1], stats, indent=1)
+    return paths
+
+
 def read_predictions(path) -> dict[str, dict]:
     """Inverse of write_predictions -> {episode_id: {'path' (T, 3) world (x, y, yaw), 'stop': bool}}."""
     data = json.loads(Path(path).read_text())
@@ -452,7 +506,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--family", default="all", help="r2r | rxr | reverie | all")
     ap.add_argument("--policy", default="model", help="model | random | forward | expert | baselines (the last three)"
                     " | all; comma-separated lists work too")
-    ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root)")
+    ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root); must exist")
+    ap.add_argument("--build-data", action="store_true", help="build the config's dataset when it is missing")
     ap.add_argument("--max-episodes", type=int, default=None, help="first N episodes per family (0 = all)")
     ap.add_argument("--out", default=None, help="output folder (default {eval.out_dir}/NAME/eval/SPLIT)")
     return ap
@@ -465,28 +520,56 @@ def _policies(text: str) -> list[str]:
         out += {"baselines": ["random", "forward", "expert"], "all": list(EP.POLICIES)}.get(p, [p])
     for p in out:
         if p not in EP.POLICY_ID:
-            raise SystemExit(f"--policy {p!r}: expected one of {', '.join(EP.POLICIES)}, baselines or all")
+            raise UserError(f"--policy {p!r}: expected one of {', '.join(EP.POLICIES)}, baselines or all")
     return out
 
 
+def _families(text: str) -> list[str]:
+    if text == "all":
+        return list(D.FAMILIES)
+    try:
+        return [D.canonical_family(f.strip()) for f in text.split(",")]
+    except ValueError as e:
+        raise UserError(f"--family: {e}") from None
+
+
+def _splits(text: str) -> list[str]:
+    splits = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [s for s in splits if s not in SPLITS]
+    if bad or not splits:
+        raise UserError(f"--split {text!r}: expected comma-separated names out of {', '.join(SPLITS)}")
+    return splits
+
+
 def main(argv=None) -> dict:
+    """The CLI (see the module docstring); every input is checked before anything compiles."""
     args = _parser().parse_args(argv)
     from .configs import get_config
     cfg = get_config(args.config, args.set)
-    splits = [x.strip() for x in (args.split or cfg.eval.split).split(",") if x.strip()]
-    families = list(D.FAMILIES) if args.family == "all" else [D.canonical_family(f) for f in args.family.split(",")]
+    splits = _splits(args.split or cfg.eval.split)
+    families = _families(args.family)
     policies = _policies(args.policy)
+    if args.max_episodes is not None and args.max_episodes < 0:
+        raise UserError(f"--max-episodes must be >= 0, got {args.max_episodes}")
+    out_dir = Path(args.out) if args.out else Path(cfg.eval.out_dir) / cfg.name / "eval" / "_".join(splits)
+    check_output_dir(out_dir)
+    root = data_root(cfg, args.data, build=args.build_data)
+    if "model" in policies and args.checkpoint is None:
+        raise UserError("--checkpoint is required for --policy model")
+    for split in splits:
+        for fam in families:
+            try:
+                ds.load_split(root, fam, split)            # meaning-level checks of the episode files, now
+            except FileNotFoundError:
+                pass
     if "model" in policies:
-        if args.checkpoint is None:
-            raise SystemExit("--checkpoint is required for --policy model")
         params, info = load_params(cfg, args.checkpoint)
+        check_dataset(root, info["config"])
         print(f"checkpoint {info['path']} (step {info['step']})")
     else:
         params = baseline_params(cfg)
-    out_dir = Path(args.out) if args.out else Path(cfg.eval.out_dir) / cfg.name / "eval" / "_".join(splits)
     t0 = time.time()
     results, records = {}, {}
-    root = data_root(cfg, args.data)
     n_max = cfg.eval.max_episodes if args.max_episodes is None else args.max_episodes
     sizes = merge_sizes(*(split_sizes(cfg, root, s, make_tokenizer(cfg), n_max) for s in splits))
     for split in splits:
@@ -505,9 +588,11 @@ def main(argv=None) -> dict:
         "device": str(jax.devices()[0])}))
     for (row, fam, split), recs in records.items():
         write_predictions(out_dir / f"predictions_{split}_{fam}_{row}.json", recs)
-    print(f"wrote {out_dir}/tables.md, results.json and predictions_*.json ({time.time() - t0:.0f} s)")
+        write_vlnce_metrics(out_dir, f"{split}_{fam}_{row}", recs)
+    print(f"wrote {out_dir}/tables.md, results.json, predictions_*.json, per_episode_*.json and stats_*.json "
+          f"({time.time() - t0:.0f} s)")
     return results
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli_main(main))

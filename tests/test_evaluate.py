@@ -16,6 +16,7 @@ from envs_mjx import dataset as ds
 from envs_mjx.navgraph import geodesic_lookup
 from experiments import ablate as AB
 from experiments import build_dataset as bd
+from experiments.user_errors import UserError
 from experiments import evaluate as EV
 from experiments import eval_data as D
 from experiments import eval_policies as EP
@@ -339,8 +340,17 @@ def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
     js = json.loads((out / "results.json").read_text())
     assert js["results"]["expert"]["SynR2R-CE"]["val_unseen"]["sr"] >= 0.95
     assert len(list(out.glob("predictions_*.json"))) == 6
-    with pytest.raises(SystemExit):
-        EV.main(["--config", "tiny", "--data", str(root), "--policy", "model"])   # a checkpoint is required
+    stats = json.loads((out / "stats_val_unseen_SynR2R-CE_expert.json").read_text())
+    per = json.loads((out / "per_episode_val_unseen_SynR2R-CE_expert.json").read_text())
+    recs = runs[("expert", "SynR2R-CE")][1]
+    assert set(stats) == {"distance_to_goal", "success", "spl", "oracle_success", "ndtw", "sdtw", "path_length",
+                          "episodes"} and stats["episodes"] == len(recs) == len(per)
+    assert stats["success"] == pytest.approx(np.mean([r["metrics"]["sr"] for r in recs]))
+    assert per[recs[0]["episode_id"]]["distance_to_goal"] == pytest.approx(recs[0]["metrics"]["ne"])
+    assert set(json.loads((out / "stats_val_unseen_SynREVERIE_random.json").read_text())) == {
+        "success", "spl", "rgs", "rgspl", "path_length", "episodes"}
+    with pytest.raises(UserError, match="--checkpoint is required"):
+        EV.main(["--config", "tiny", "--data", str(root), "--policy", "model"])
 
 
 def test_ablation_variants():
@@ -439,7 +449,7 @@ def test_visualize_writes_png_and_mp4(root, prep, params, tmp_path):
     _, recs = EV.evaluate_split(CFG, params, SPLIT, "r2r", policy="model", record=True, prepared=prep,
                                 episode_ids=[ep.episode_id])
     assert n == recs[0]["planning_steps"]
-    assert ckpt.endswith("ckpt_00000007.npz")
+    assert ckpt.endswith("ckpt_00000007.safetensors")
 
 
 def test_trainer_evaluation_draws_pictures_through_the_same_program(runs, root, prep, params, tmp_path,
