@@ -1,6 +1,6 @@
 """Throughput of the compiled training steps: `python -m experiments.bench_train --config NAME [--iters N]
 [--phase pretrain,finetune] [--baseline] [--set key=value ...] [--json PATH] [--compile-only]
-[--xla-variants 'SPEC;SPEC']`.
+[--xla-variants 'SPEC;SPEC'] [--programs LAYOUT:DTYPE,...] [--peak-tflops DTYPE=T,...]`.
 
 For each phase: compile time split into tracing, lowering to StableHLO (with the module's size in lines) and XLA
 compilation, then `iters` timed iterations (after one warm-up
@@ -9,6 +9,14 @@ and, for fine-tuning, low-level environment actions/s. The steps are exactly the
 `jit_steps`), on every local device, from freshly initialised parameters (fine-tuning agent steps per iteration
 depend on when the policy stops, so they differ from a trained run's). `bench_pretrain` / `bench_finetune`
 return the figures as dicts (`experiments.bench` style); the table goes to stdout, the JSON to --json.
+
+--programs measures each phase once per program variant in the same process, on the same data and initial
+parameters: train.pretrain_layout (`scan`: render, perceive and plan inside the scan over all steps; `packed`:
+perception over the packed valid poses, only the planner in the scan) and model.compute_dtype; the default
+'scan:float32,packed:bfloat16' puts the earlier program beside the new one. Every row also reads the compiled
+program (`hlo_stats`): matmul + convolution FLOPs per iteration with loop bodies weighted by their trip counts,
+achieved TFLOP/s at the measured rate and MFU against the card's dense peak for the program's compute dtype
+(`PEAK_TFLOPS`; --peak-tflops for other cards), kernels launched per iteration, and XLA's memory figures.
 
 --xla-variants compiles every phase once per variant, each a comma-separated list of XLA debug options passed to
 `Lowered.compile(compiler_options=...)` (e.g. 'default;xla_gpu_autotune_level=0'; 'default' or '' = none), so
@@ -34,12 +42,20 @@ from .configs import add_config_arguments
 __all__ = ["bench_pretrain", "bench_finetune", "format_table", "main"]
 
 
+# Dense peak TFLOP/s by compute dtype (NVIDIA's H100 SXM figures without sparsity; the H200 has the same compute):
+# float32 is the CUDA cores' (no TF32), the figure the earlier MFU estimate used
+PEAK_TFLOPS = {"H100": {"float32": 66.9, "bfloat16": 989.4}, "H200": {"float32": 66.9, "bfloat16": 989.4}}
+PROGRAMS = "scan:float32,packed:bfloat16"
+OLD_PROGRAMS = ("scan/float32", "float32")     # the earlier programs, the table's 'vs old' reference
+
+
 class Setup(NamedTuple):
     fns: object                 # make_train.TrainFns
     steps: tuple                # (pretrain, finetune) jitted steps
     data: object
     state: dict
     times: dict                 # {'load_data_s', 'init_s'}
+    mesh: object = None
 
 
 def _setup(cfg, n_devices: int | None = None) -> Setup:
@@ -59,7 +75,59 @@ def _setup(cfg, n_devices: int | None = None) -> Setup:
     state = jax.block_until_ready(parallel.init_on_host(lambda: fns.init(jax.random.key(cfg.seed)), mesh))
     times = {"load_data_s": t1 - t0, "init_s": time.perf_counter() - t1}
     print(f"setup: data {times['load_data_s']:.1f} s, init {times['init_s']:.1f} s", flush=True)
-    return Setup(fns, jit_steps(fns, mesh, donate=False), data, state, times)
+    return Setup(fns, jit_steps(fns, mesh, donate=False), data, state, times, mesh)
+
+
+def with_program(su: Setup, cfg) -> Setup:
+    """su's data and initial state with the training functions of `cfg` (a program variant of su's config: the
+    parameter tree does not depend on the layout or the compute dtype)."""
+    from .make_train import jit_steps, make_train
+    fns = make_train(cfg, mesh=su.mesh)
+    return su._replace(fns=fns, steps=jit_steps(fns, su.mesh, donate=False))
+
+
+def parse_programs(spec: str) -> list[tuple[str, str]]:
+    """'scan:float32,packed:bfloat16' -> [('scan', 'float32'), ('packed', 'bfloat16')]."""
+    from p3nav_jax.layers import COMPUTE_DTYPES
+
+    from .make_train import PRETRAIN_LAYOUTS
+    out = []
+    for part in (p.strip() for p in spec.split(",")):
+        layout, _, dtype = part.partition(":")
+        if layout not in PRETRAIN_LAYOUTS or dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"--programs: expected comma-separated LAYOUT:DTYPE with LAYOUT in {PRETRAIN_LAYOUTS} "
+                             f"and DTYPE in {COMPUTE_DTYPES}, got {part!r}")
+        out.append((layout, dtype))
+    return out
+
+
+def parse_peaks(spec: str) -> dict:
+    """'float32=67,bfloat16=989' -> {'float32': 67.0, 'bfloat16': 989.0} ('' -> {})."""
+    out = {}
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        k, _, v = part.partition("=")
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise ValueError(f"--peak-tflops: expected comma-separated DTYPE=TFLOPS, got {part!r}") from None
+    return out
+
+
+def peak_tflops(device_kind: str, dtype: str, override: dict | None = None) -> float:
+    """The dense peak of `device_kind` (jax Device.device_kind) for dtype; NaN for cards not in PEAK_TFLOPS."""
+    if override and dtype in override:
+        return override[dtype]
+    for name, peaks in PEAK_TFLOPS.items():
+        if name in device_kind:
+            return peaks[dtype]
+    return float("nan")
+
+
+def program_rates(stats: dict, timing: dict, dtype: str, override: dict | None = None) -> dict:
+    """Achieved TFLOP/s and MFU of a timed program from its `hlo_stats.compiled_stats`."""
+    tflops = stats["hlo_flops"] * timing["it_per_s"] / 1e12
+    peak = peak_tflops(jax.devices()[0].device_kind, dtype, override)
+    return {"tflops": tflops, "peak_tflops": peak, "mfu": tflops / peak}
 
 
 def parse_variants(spec: str) -> list[dict]:
@@ -83,9 +151,12 @@ def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
             "low_level_steps_per_s": low / dt, "last_total": float(m["total"])}, state
 
 
-def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, variants=({},), setup_times=None) -> dict:
-    """Compile once per variant of XLA options (the first is the one timed; iters=0: compile only)."""
+def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, variants=({},), setup_times=None,
+           dtype: str = "float32", peaks: dict | None = None) -> dict:
+    """Compile once per variant of XLA options (the first is the one timed and read by `hlo_stats`; iters=0:
+    compile only)."""
     from .compile_timing import compile_timed
+    from .hlo_stats import compiled_stats
     compiles = []
     for k, opts in enumerate(variants):
         c, times = compile_timed(jitted, (state, data, *args), opts, count_lines=True,
@@ -94,43 +165,59 @@ def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, varian
         compiles.append(times)
         if k == 0:
             compiled = c
+    stats = compiled_stats(compiled)
     out = _timed(compiled, state, data, args, iters)[0] if iters > 0 else {
         "iterations": 0, "seconds": 0.0, "it_per_s": float("nan"), "agent_steps_per_s": float("nan"),
         "low_level_steps_per_s": float("nan"), "last_total": float("nan")}
-    return {"phase": phase, **info, **compiles[0], "compiles": compiles, **out, "setup": dict(setup_times or {}),
-            "device": str(jax.devices()[0]), "devices": len(jax.devices())}
+    return {"phase": phase, **info, **compiles[0], "compiles": compiles, **out, **stats,
+            **program_rates(stats, out, dtype, peaks), "setup": dict(setup_times or {}),
+            "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+            "devices": len(jax.devices())}
 
 
 _NO_POISON = np.array([-1, -1], np.int32)
 
 
-def bench_pretrain(cfg, iters: int = 5, setup=None, variants=({},)) -> dict:
+def _program(cfg) -> dict:
+    return {"program": f"{cfg.train.pretrain_layout}/{cfg.model.compute_dtype}"}
+
+
+def bench_pretrain(cfg, iters: int = 5, setup=None, variants=({},), peaks=None) -> dict:
     """Pretraining step throughput (stage 2: every module and the sampled task)."""
     su = setup or _setup(cfg)
     return _bench("pretrain", su.steps[0], su.state, su.data, (np.int32(2), np.int32(0), _NO_POISON), iters,
-                  {"batch": cfg.train.pretrain_batch, "steps_per_episode": cfg.train.pretrain_max_steps}, variants,
-                  su.times)
+                  {"batch": cfg.train.pretrain_batch, "steps_per_episode": cfg.train.pretrain_max_steps,
+                   **_program(cfg)}, variants, su.times, cfg.model.compute_dtype, peaks)
 
 
-def bench_finetune(cfg, iters: int = 5, setup=None, variants=({},)) -> dict:
+def bench_finetune(cfg, iters: int = 5, setup=None, variants=({},), peaks=None) -> dict:
     """Fine-tuning step throughput (teacher + student rollouts of up to train.finetune_max_steps steps)."""
     su = setup or _setup(cfg)
     state = su.fns.finetune_init(su.state["params"], su.state["key"])
     return _bench("finetune", su.steps[1], state, su.data, (np.int32(0), _NO_POISON), iters,
-                  {"batch": cfg.train.finetune_batch, "max_steps": cfg.train.finetune_max_steps}, variants, su.times)
+                  {"batch": cfg.train.finetune_batch, "max_steps": cfg.train.finetune_max_steps,
+                   "program": cfg.model.compute_dtype}, variants, su.times, cfg.model.compute_dtype, peaks)
 
 
 def format_table(results: list[dict]) -> str:
-    """One row per (phase, batch): compile s, it/s, agent planning steps/s, env actions/s, and the ratio of
-    agent steps/s to the batch-1 row of the same phase when one was measured (what batching buys)."""
+    """One row per (phase, program, batch): compile s, it/s, agent planning steps/s and their ratio to the earlier
+    program's row of the phase (scan layout, float32), env actions/s, the ratio of agent steps/s to the batch-1 row
+    of the same phase when one was measured (what batching buys), achieved TFLOP/s, MFU, kernels per iteration and
+    XLA's memory (arguments + outputs + temporaries)."""
     base = {r["phase"]: r["agent_steps_per_s"] for r in results if r["batch"] == 1}
-    head = (f"{'phase':<9} {'batch':>5} {'compile s':>9} {'it/s':>8} "
-            f"{'agent steps/s':>13} {'actions/s':>9} {'vs b=1':>7}")
+    old = {r["phase"]: r["agent_steps_per_s"] for r in results if r.get("program") in OLD_PROGRAMS}
+    head = (f"{'phase':<9} {'program':<16} {'batch':>5} {'compile s':>9} {'it/s':>8} {'agent steps/s':>13} "
+            f"{'vs old':>6} {'actions/s':>9} {'vs b=1':>7} {'TFLOP/s':>8} {'MFU %':>6} {'kernels/it':>10} "
+            f"{'mem GiB':>7}")
     rows = [head, "-" * len(head)]
     for r in results:
         ratio = r["agent_steps_per_s"] / base[r["phase"]] if base.get(r["phase"]) else float("nan")
-        rows.append(f"{r['phase']:<9} {r['batch']:>5} {r['compile_s']:>9.1f} {r['it_per_s']:>8.3f} "
-                    f"{r['agent_steps_per_s']:>13.2f} {r['low_level_steps_per_s']:>9.1f} {ratio:>7.2f}")
+        vs = r["agent_steps_per_s"] / old[r["phase"]] if old.get(r["phase"]) else float("nan")
+        mem = sum(r.get("memory_gib", {}).values()) if r.get("memory_gib") else float("nan")
+        rows.append(f"{r['phase']:<9} {r.get('program', ''):<16} {r['batch']:>5} {r['compile_s']:>9.1f} "
+                    f"{r['it_per_s']:>8.3f} {r['agent_steps_per_s']:>13.2f} {vs:>6.2f} "
+                    f"{r['low_level_steps_per_s']:>9.1f} {ratio:>7.2f} {r.get('tflops', float('nan')):>8.3f} "
+                    f"{100 * r.get('mfu', float('nan')):>6.2f} {r.get('kernels', float('nan')):>10.0f} {mem:>7.2f}")
     return "\n".join(rows)
 
 
@@ -149,9 +236,16 @@ def main(argv=None) -> int:
     ap.add_argument("--xla-variants", default="default",
                     help="';'-separated variants of comma-separated XLA debug options KEY=VALUE to compile each "
                          "phase with ('default' = none); the first variant's executable is timed")
+    ap.add_argument("--programs", default=PROGRAMS,
+                    help=f"comma-separated LAYOUT:DTYPE program variants to measure side by side (train."
+                         f"pretrain_layout : model.compute_dtype; default {PROGRAMS})")
+    ap.add_argument("--peak-tflops", default="", help="DTYPE=TFLOPS,... dense peaks for the MFU column (default: "
+                                                      "the card's entry in PEAK_TFLOPS, else no MFU)")
     args = ap.parse_args(argv)
     try:
         variants = parse_variants(args.xla_variants)
+        programs = parse_programs(args.programs)
+        peaks = parse_peaks(args.peak_tflops)
     except ValueError as e:
         ap.error(str(e))
     phases = ["pretrain", "finetune"] if args.phase == "both" else args.phase.split(",")
@@ -168,11 +262,19 @@ def main(argv=None) -> int:
         setup = _setup(c)
         for phase in phases:
             fn = {"pretrain": bench_pretrain, "finetune": bench_finetune}[phase]
-            results.append(fn(c, 0 if args.compile_only else args.iters, setup, variants))
-            print(json.dumps(results[-1]), flush=True)
-            if args.json:       # after every phase: a run stopped at a time limit keeps what it measured
-                with open(args.json, "w") as f:
-                    json.dump(results, f, indent=1)
+            seen = set()
+            for layout, dtype in programs:
+                if phase == "finetune" and dtype in seen:       # fine-tuning has no layout: once per dtype
+                    continue
+                seen.add(dtype)
+                pc = dataclasses.replace(c, model=dataclasses.replace(c.model, compute_dtype=dtype),
+                                         train=dataclasses.replace(c.train, pretrain_layout=layout))
+                results.append(fn(pc, 0 if args.compile_only else args.iters, with_program(setup, pc), variants,
+                                  peaks))
+                print(json.dumps(results[-1]), flush=True)
+                if args.json:   # after every row: a run stopped at a time limit keeps what it measured
+                    with open(args.json, "w") as f:
+                        json.dump(results, f, indent=1)
     print(format_table(results))
     return 0
 

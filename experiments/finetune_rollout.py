@@ -29,6 +29,7 @@ from envs_mjx import agent_env
 from envs_mjx.env import EpisodeArrays, NavEnv
 from envs_mjx.expert import expert_node
 from p3nav_jax import model as model_lib
+from p3nav_jax.layers import cast_kernels
 
 __all__ = ["node_ce", "RolloutOut", "finetune_rollout"]
 
@@ -67,6 +68,9 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     mcfg, tcfg = cfg.model, cfg.train
     b = tokens.shape[0]
     k_reset, k_loop = jax.random.split(key)
+    # the matmul kernels in model.compute_dtype once, not per step (model's functions then cast nothing)
+    planner_params = cast_kernels(planner_params, mcfg.compute_dtype)
+    frozen_params = cast_kernels(frozen_params, mcfg.compute_dtype)
     params = {**frozen_params, "planner": planner_params}
     # Frozen modules (text encoder, Model I) run in evaluation mode (no dropout) and carry no gradient (the gradient
     # is taken with respect to planner_params alone); the planner, the only module that learns, runs in training

@@ -5,6 +5,9 @@
 #                and the card's name in the log.
 #   gpu_xla_env: XLA without GEMM autotuning or Triton GEMM fusions; the compile cache in the working tree
 #                (git-ignored, so it stays on the machine between runs).
+#   gpu_build_data LOG ARGS...: the dataset of --config "$CONFIG" ARGS built on the host CPU (its worker processes
+#                would each claim GPU memory otherwise; so it gives the same files as a CPU machine's build), its log
+#                in LOG; prints the elapsed time (from $T0), or the log's tail and fails.
 #   drop_warp_noise: a filter for logs: MJX prints a line per process on failing to import the optional warp
 #                backend, which nothing here uses.
 gpu_install() {
@@ -22,4 +25,11 @@ gpu_xla_env() {
 }
 drop_warp_noise() {
   grep -v -i "import warp\|mujoco_warp"
+}
+gpu_build_data() {
+  local log=$1; shift
+  JAX_PLATFORMS=cpu python3 -m experiments.build_dataset --config "$CONFIG" "$@" --workers 16 2>&1 \
+    | drop_warp_noise > "$log"
+  [ "${PIPESTATUS[0]}" = 0 ] || { tail -20 "$log"; return 1; }
+  echo "data built at $(( $(date +%s) - T0 )) s"
 }

@@ -12,10 +12,14 @@ loss, its gradient and the AdamW update follow. `jit_steps` compiles them for a 
 
 Pretraining (paper Sec. 4.1). Each episode of the batch is replayed along its ground-truth path: at pose t the
 agent is teleported there (`env.teleport`; t = 0 is the start pose, later poses face along the incoming path
-segment), the panorama is rendered, the agent step runs (Model I + graph + planner; rematerialised per step),
-the intermediate targets of that pose are looked up (`envs_mjx.targets.pose_targets`) and the intermediate
-losses computed per episode and step. Then ONE auxiliary task per mini-batch, drawn inside jit from the
-`train.task_*` weights and selected with `lax.switch` (a single compiled program; only the chosen branch runs):
+segment), the panorama is rendered, the agent step runs (Model I + graph + planner), the intermediate targets of
+that pose are looked up (`envs_mjx.targets.pose_targets`) and the intermediate losses computed per episode and
+step. `train.pretrain_layout` says how: "packed" (default) renders and perceives all valid poses of the
+mini-batch as one batch (`pose_packing`) and scans only the planner (rematerialised per step), "scan" does all of
+it inside one scan over every step, padding included; the two give the same losses (docs/design.md). The matmul
+kernels are cast to model.compute_dtype once per step (`layers.cast_kernels`). Then ONE auxiliary task per
+mini-batch, drawn inside jit from the `train.task_*` weights and selected with `lax.switch` (a single compiled
+program; only the chosen branch runs):
   MLM  BERT masking of the instruction, decoded with cross-attention to the BEV B of one random step of the path;
   SAP  cross-entropy of the global / local / fused scores against the expert's node at every step
        (`envs_mjx.expert.expert_node`; its scores are computed along the path anyway);
@@ -54,23 +58,45 @@ from envs_mjx.targets import batch_targets, target_spec
 from p3nav_jax import model as model_lib
 from p3nav_jax import text as text_lib
 from p3nav_jax.config import OptimConfig
-from p3nav_jax.layers import split_key
+from p3nav_jax.geometry import to_world_frame
+from p3nav_jax.layers import cast_kernels, check_compute_dtype, split_key
 from p3nav_jax.optim import adamw_init, adamw_update, trainable_mask
-from p3nav_jax.perception import Targets, intermediate_losses
+from p3nav_jax.perception import Features, Targets, intermediate_losses
 from p3nav_jax.pretrain_heads import mlm_loss, og_loss, sap_loss
 
 from . import parallel
 from .fault_injection import FINETUNE_TERMS, INTERMEDIATE_TERMS, PRETRAIN_TERMS, inject_nan
 from .finetune_rollout import finetune_rollout
+from .pose_packing import pack_indices, pack_size, packed_states
 from .train_data import TrainData, episode_batch
 
 __all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "compiled_steps", "program_config",
            "pretrain_optim", "finetune_optim", "ground_truth_poses", "og_target", "per_example_intermediate",
-           "sample_indices"]
+           "sample_indices", "PRETRAIN_LAYOUTS", "PathSums", "planner_features"]
 
 TASKS = ("mlm", "sap", "og", "none")
+PRETRAIN_LAYOUTS = ("packed", "scan")
 PERCEPTION_MODULES = (("perception", "backbone"), ("perception", "bev_encoder"), ("perception", "object_decoder"),
                       ("perception", "map_decoder"))
+
+
+class PathSums(NamedTuple):
+    """What a pretraining layout hands the loss: sums over the valid (step, episode) pairs of the intermediate
+    losses (dict of ()) and the SAP terms weighted by valid episodes (dict of ()), their weight sap_n (); the BEV B
+    at MLM's step (B, S*S, C); at each episode's last pose the OG logits (B, N_o), predicted object centres
+    (B, N_o, 2) world and class logits (B, N_o, classes); n_valid () the number of valid pairs."""
+    inter_sum: dict
+    sap_sum: dict
+    sap_n: jax.Array
+    bev_pick: jax.Array
+    og_last: jax.Array
+    objw_last: jax.Array
+    objl_last: jax.Array
+    n_valid: jax.Array
+
+
+def _zero_sap() -> dict:
+    return {k: jnp.zeros(()) for k in ("sap", "sap_global", "sap_local", "sap_fused")}
 
 
 class TrainFns(NamedTuple):
@@ -79,6 +105,10 @@ class TrainFns(NamedTuple):
     finetune_init: Callable       # (params, key) -> fine-tuning state
     finetune_step: Callable       # (state, data, it, poison) -> (state, metrics)
     masks: Callable               # params -> (stage-1, stage-2, fine-tuning) trainable masks (python-bool trees)
+    pretrain_loss: Callable       # (params, episode, extras, tables, key, stage) -> (loss, metrics), the mini-batch
+                                  # given (`train_data.episode_batch`); what pretrain_step differentiates
+    path_sums: Callable           # (params, episode, extras, tables, 4 keys) -> PathSums, what the loss reads of
+                                  # the replayed paths (train.pretrain_layout's program)
     env: NavEnv
     tasks: tuple                  # names of the auxiliary tasks in lax.switch order
     task_probs: np.ndarray        # their sampling probabilities
@@ -133,6 +163,14 @@ def per_example_intermediate(feats, targets: Targets, cfg) -> dict:
     return jax.vmap(one)(feats, targets)
 
 
+def planner_features(feats: Features) -> Features:
+    """feats with the fields only the intermediate losses read (the depth logits and targets, the candidates'
+    heatmap scores) emptied to (N, 0), so the packed layout's planning scan does not carry them."""
+    empty = lambda x: jnp.zeros(x.shape[:1] + (0,), x.dtype)
+    return feats._replace(depth_logits=empty(feats.depth_logits), depth_bin=empty(feats.depth_bin),
+                          depth_valid=empty(feats.depth_valid), cand_score=empty(feats.cand_score))
+
+
 def _perception_total(losses: dict, cfg) -> jax.Array:
     """The stage-1 part of the intermediate losses: depth, objects, map (model.loss_w_* weights)."""
     return (cfg.loss_w_depth * losses["depth"] + cfg.loss_w_object * (losses["obj_cls"] + losses["obj_box"])
@@ -185,31 +223,47 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         return {"params": params, "opt": adamw_init(params), "key": key}
 
     # ------------------------------------------------------------------------------------ pretraining
+    if tcfg.pretrain_layout not in PRETRAIN_LAYOUTS:
+        raise ValueError(f"train.pretrain_layout must be one of {PRETRAIN_LAYOUTS}, got {tcfg.pretrain_layout!r}")
+    if tcfg.pretrain_layout == "packed" and cfg.env.max_episode_steps < tcfg.pretrain_max_steps:
+        raise ValueError(f"train.pretrain_layout 'packed' needs env.max_episode_steps >= train.pretrain_max_steps "
+                         f"({tcfg.pretrain_max_steps}), got {cfg.env.max_episode_steps}")
+    check_compute_dtype(mcfg.compute_dtype)
+    if tcfg.perceive_chunk < 0:
+        raise ValueError(f"train.perceive_chunk must be >= 0 (0: one chunk), got {tcfg.perceive_chunk}")
+
     def model_step(params, agent, obs, text, key):
         k_pp, k_pl = split_key(key, 2)
         feats = model_lib.perceive(params, obs, mcfg, key=k_pp, train=True)
         return model_lib.plan(params, agent, feats, obs.pose, text, mcfg, key=k_pl, train=True)
 
-    step_fn = jax.checkpoint(model_step) if tcfg.remat else model_step
+    def plan_step(params, agent, feats, pose, text, key):
+        return model_lib.plan(params, agent, feats, pose, text, mcfg, key=key, train=True, with_og=False)
 
-    def pretrain_loss(params, episode, extras, tables, key, stage):
+    step_fn = jax.checkpoint(model_step) if tcfg.remat else model_step
+    plan_fn = jax.checkpoint(plan_step) if tcfg.remat else plan_step
+
+    def add_sap(sap_sum, sap_n, agent, out, pose, ok, episode):
+        """The step's SAP terms (expert label on the agent's graph) added, weighted by its valid episodes."""
+        label = expert_node(agent.graph, out.scores.allowed, episode, pose[:, :2], tcfg.expert_stop_radius,
+                            env.cfg.success_distance)
+        sap = sap_loss(out.scores, out.cand_node, out.cand_mask, label, ok, mcfg)
+        n_t = ok.astype(jnp.float32).sum()
+        return {kk: sap_sum[kk] + sap[kk] * n_t for kk in sap_sum}, sap_n + n_t
+
+    def scan_layout(params, episode, extras, tables, text, k_reset, k_loop, pick, last):
+        """Render, perceive and plan inside one scan over all pretrain_max_steps steps (every slot, padding
+        included)."""
         b = extras.tokens.shape[0]
-        k_text, k_reset, k_loop, k_task, k_pick, k_mlm = jax.random.split(key, 6)
-        text = model_lib.encode_instruction(params, extras.tokens, extras.tok_mask, mcfg, key=k_text, train=True)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, b), episode)
         agent = model_lib.init_agent_state(mcfg, b)
         poses, valid = ground_truth_poses(extras.ref_path, extras.ref_mask, episode.start_pose,
                                           tcfg.pretrain_max_steps)
-        n_valid = valid.sum(0)                                                          # (B,)
-        pick = jax.random.randint(k_pick, (b,), 0, jnp.maximum(n_valid, 1))            # MLM's step
-        last = jnp.maximum(n_valid - 1, 0)
-        c = mcfg.d_model
         zero_inter = {k: jnp.zeros(()) for k in INTERMEDIATE_TERMS}
-        carry0 = (state, agent, jnp.zeros((b, mcfg.bev_size ** 2, c)), jnp.zeros((b, mcfg.num_object_queries)),
-                  jnp.zeros((b, mcfg.num_object_queries, 2)), jnp.zeros((b, mcfg.num_object_queries,
-                                                                         mcfg.num_object_classes)),
-                  zero_inter, {"sap": jnp.zeros(()), "sap_global": jnp.zeros(()), "sap_local": jnp.zeros(()),
-                               "sap_fused": jnp.zeros(())}, jnp.zeros(()))
+        carry0 = (state, agent, jnp.zeros((b, mcfg.bev_size ** 2, mcfg.d_model)),
+                  jnp.zeros((b, mcfg.num_object_queries)), jnp.zeros((b, mcfg.num_object_queries, 2)),
+                  jnp.zeros((b, mcfg.num_object_queries, mcfg.num_object_classes)), zero_inter, _zero_sap(),
+                  jnp.zeros(()))
 
         def body(carry, xs):
             state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
@@ -222,25 +276,94 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             inter = per_example_intermediate(f, targets, mcfg)
             w = ok.astype(jnp.float32)
             inter_sum = {kk: inter_sum[kk] + (inter[kk] * w).sum() for kk in INTERMEDIATE_TERMS}
-            label = expert_node(agent.graph, out.scores.allowed, episode, obs.pose[:, :2], tcfg.expert_stop_radius,
-                                env.cfg.success_distance)
-            sap = sap_loss(out.scores, out.cand_node, out.cand_mask, label, ok, mcfg)
-            n_t = w.sum()
-            sap_sum = {kk: sap_sum[kk] + sap[kk] * n_t for kk in sap_sum}
+            sap_sum, sap_n = add_sap(sap_sum, sap_n, agent, out, obs.pose, ok, episode)
             here = lambda sel, new, old: jnp.where(sel.reshape(sel.shape + (1,) * (new.ndim - 1)), new, old)
             bev_pick = here(pick == t, f.bev, bev_pick)
             og_last = here(last == t, out.og_logits, og_last)
             objw_last = here(last == t, out.obj_world, objw_last)
             objl_last = here(last == t, f.obj_logits, objl_last)
-            return (state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n + n_t), None
+            return (state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n), None
 
         keys = jax.random.split(k_loop, tcfg.pretrain_max_steps)
         xs = (jnp.arange(tcfg.pretrain_max_steps), poses, valid, keys)
         carry, _ = jax.lax.scan(body, carry0, xs)
         _, _, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
-        n_steps = jnp.maximum(valid.sum(), 1).astype(jnp.float32)
-        terms = {k: v / n_steps for k, v in inter_sum.items()}
-        sap_means = {k: v / jnp.maximum(sap_n, 1.0) for k, v in sap_sum.items()}
+        return PathSums(inter_sum, sap_sum, sap_n, bev_pick, og_last, objw_last, objl_last, valid.sum())
+
+    def packed_layout(params, episode, extras, tables, text, k_reset, k_loop, pick, last):
+        """Render and perceive every valid pose of the mini-batch as one packed batch (`pose_packing`), the
+        intermediate losses over it; then only the planner in a scan over min(pretrain_max_steps, Lp) steps (no
+        episode has a valid pose beyond its path's Lp points), reading each step's features from the packed ones.
+        The same losses as `scan_layout` (its keys split the same way for the planner; with model.dropout > 0
+        the perception trunk and the OG head draw their masks from other keys)."""
+        b, lp = extras.ref_mask.shape
+        steps = min(tcfg.pretrain_max_steps, lp)
+        poses, valid = ground_truth_poses(extras.ref_path, extras.ref_mask, episode.start_pose, steps)
+        pk = pack_indices(valid, pack_size(b, tcfg.pretrain_max_steps, lp))
+        state = packed_states(env, episode, pk.episode, poses.reshape(-1, 3)[pk.src], k_reset)
+        house = extras.house[pk.episode]
+        obs = parallel.shard_batch(agent_env.observation(env, state, cfg, tables, house), mesh)
+        keys = jax.random.split(k_loop, tcfg.pretrain_max_steps)             # the scan layout's step keys
+        k_perceive, k_og = jax.random.split(jax.random.fold_in(k_loop, tcfg.pretrain_max_steps))
+        feats = perceive_packed(params, obs, k_perceive)
+        targets = Targets(**batch_targets(tables, house, obs.pose, spec))
+        inter = per_example_intermediate(feats, targets, mcfg)
+        w = pk.ok.astype(jnp.float32)
+        inter_sum = {kk: (inter[kk] * w).sum() for kk in INTERMEDIATE_TERMS}
+
+        step_feats = jax.tree_util.tree_map(lambda x: x[pk.slot], planner_features(feats))   # (T', B, ...)
+        step_pose = obs.pose[pk.slot]
+
+        def body(carry, xs):
+            agent, sap_sum, sap_n = carry
+            f, pose, ok, k = xs
+            agent, out = plan_fn(params, agent, f, pose, text, split_key(k, 2)[1])
+            sap_sum, sap_n = add_sap(sap_sum, sap_n, agent, out, pose, ok, episode)
+            return (agent, sap_sum, sap_n), None
+
+        carry0 = (model_lib.init_agent_state(mcfg, b), _zero_sap(), jnp.zeros(()))
+        (_, sap_sum, sap_n), _ = jax.lax.scan(body, carry0, (step_feats, step_pose, valid, keys[:steps]))
+        cols = jnp.arange(b)
+        at_pick, at_last = pk.slot[jnp.minimum(pick, steps - 1), cols], pk.slot[jnp.minimum(last, steps - 1), cols]
+        f_last = jax.tree_util.tree_map(lambda x: x[at_last], feats)
+        og_last = model_lib.ground_objects(params, f_last, text, mcfg, key=k_og, train=True)
+        objw_last = to_world_frame(f_last.obj_boxes[..., :2], obs.pose[at_last])
+        return PathSums(inter_sum, sap_sum, sap_n, feats.bev[at_pick], og_last, objw_last, f_last.obj_logits,
+                        valid.sum())
+
+    def perceive_packed(params, obs, key):
+        """model.perceive over the packed batch (P, ...): at once, or (train.perceive_chunk > 0) in chunks of that
+        many entries, each rematerialised in the backward pass (its activations not kept)."""
+        p, c = obs.pose.shape[0], tcfg.perceive_chunk
+        if c <= 0 or c >= p:
+            return model_lib.perceive(params, obs, mcfg, key=key, train=True)
+        n = -(-p // c)
+        rows = jnp.arange(n * c) % p                                         # the last chunk padded with repeats
+        chunks = jax.tree_util.tree_map(lambda x: x[rows].reshape((n, c) + x.shape[1:]), obs)
+        one = jax.checkpoint(lambda o, k: model_lib.perceive(params, o, mcfg, key=k, train=True))
+        out = jax.lax.map(lambda a: one(*a), (chunks, jax.random.split(key, n)))
+        return jax.tree_util.tree_map(lambda x: x.reshape((n * c,) + x.shape[2:])[:p], out)
+
+    layout = {"scan": scan_layout, "packed": packed_layout}[tcfg.pretrain_layout]
+
+    def path_sums(params, episode, extras, tables, keys) -> PathSums:
+        """The instruction encoded and the mini-batch replayed along its paths in the configured layout.
+        keys: (text dropout, reset, the steps, MLM's step)."""
+        k_text, k_reset, k_loop, k_pick = keys
+        b = extras.tokens.shape[0]
+        text = model_lib.encode_instruction(params, extras.tokens, extras.tok_mask, mcfg, key=k_text, train=True)
+        n_valid = jnp.minimum(jnp.maximum(extras.ref_mask.sum(-1), 1), tcfg.pretrain_max_steps)    # (B,)
+        pick = jax.random.randint(k_pick, (b,), 0, n_valid)                            # MLM's step
+        return layout(params, episode, extras, tables, text, k_reset, k_loop, pick, n_valid - 1)
+
+    def pretrain_loss(params, episode, extras, tables, key, stage):
+        params = cast_kernels(params, mcfg.compute_dtype)        # once, not per planning step
+        k_text, k_reset, k_loop, k_task, k_pick, k_mlm = jax.random.split(key, 6)
+        sums = path_sums(params, episode, extras, tables, (k_text, k_reset, k_loop, k_pick))
+        bev_pick, og_last, objw_last, objl_last = sums.bev_pick, sums.og_last, sums.objw_last, sums.objl_last
+        n_steps = jnp.maximum(sums.n_valid, 1).astype(jnp.float32)
+        terms = {k: v / n_steps for k, v in sums.inter_sum.items()}
+        sap_means = {k: v / jnp.maximum(sums.sap_n, 1.0) for k, v in sums.sap_sum.items()}
 
         # one auxiliary task per mini-batch
         task = jnp.where(stage == 1, len(TASKS) - 1, jax.random.categorical(k_task, logp)).astype(jnp.int32)
@@ -269,7 +392,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         terms["intermediate"] = jnp.where(stage == 1, _perception_total(terms, mcfg), _full_total(terms, mcfg))
         terms["total"] = tcfg.w_intermediate * terms["intermediate"] + terms["aux"]
         metrics = {**terms, **{k: v for k, v in sap_means.items() if k != "sap"}, "task": task,
-                   "agent_steps": valid.sum().astype(jnp.float32)}
+                   "agent_steps": sums.n_valid.astype(jnp.float32)}
         return terms["total"], metrics
 
     def pretrain_step(state, data: TrainData, stage, it, poison):
@@ -334,7 +457,8 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         return {"params": new_params, "opt": new_opt, "key": key}, {**metrics, **stats}
 
     return TrainFns(init=init, pretrain_step=pretrain_step, finetune_init=finetune_init, finetune_step=finetune_step,
-                    masks=masks_for, env=env, tasks=TASKS, task_probs=probs)
+                    masks=masks_for, pretrain_loss=pretrain_loss, path_sums=path_sums, env=env, tasks=TASKS,
+                    task_probs=probs)
 
 
 def jit_steps(fns: TrainFns, mesh=None, donate: bool = False):

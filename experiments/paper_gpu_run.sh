@@ -47,12 +47,7 @@ mkdir -p "$OUT"
 . "$(dirname "$0")/gpu_common.sh"
 gpu_install || exit 1
 D="--set data.train_houses=${TRAIN_HOUSES:-16} --set data.val_unseen_houses=${VAL_HOUSES:-2} --set data.test_unseen_houses=1"
-# The build runs on the host CPU (its worker processes would each claim GPU memory otherwise) and so gives the same
-# files as a CPU machine's build.
-JAX_PLATFORMS=cpu python3 -m experiments.build_dataset --config "$CONFIG" $D --workers 16 2>&1 \
-  | drop_warp_noise > "$OUT/build.log"
-[ "${PIPESTATUS[0]}" = 0 ] || { tail -20 "$OUT/build.log"; exit 1; }
-echo "data built at $(( $(date +%s) - T0 )) s"
+gpu_build_data "$OUT/build.log" $D || exit 1
 gpu_xla_env
 RUN=$PWD/runs/gpu_$CONFIG
 RESUME=

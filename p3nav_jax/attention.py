@@ -27,7 +27,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .layers import Params, dense, dense_init, dropout as _dropout, layer_norm, layer_norm_init, split_key
+from .layers import (Params, dense, dense_init, dropout as _dropout, layer_norm, layer_norm_init, mixed_einsum,
+                     split_key)
 
 # Large but finite: exp(NEG - max) underflows to exactly 0 in float32, and NEG - NEG = 0 stays finite
 # for rows whose keys are all masked (no inf - inf = NaN).
@@ -93,7 +94,8 @@ def mha(params: Params, q: jax.Array, kv: jax.Array, n_heads: int, key_mask: jax
 
     # Softmax in at least float32 whatever the activation dtype (bf16 logits lose the masking margin).
     f32 = jnp.promote_types(qh.dtype, jnp.float32)
-    logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh).astype(f32)        # (..., H, Lq, Lk)
+    cdt = params["q"]["w"].dtype                                            # compute dtype (layers.cast_kernels)
+    logits = mixed_einsum("...qhd,...khd->...hqk", qh, kh, cdt).astype(f32)  # (..., H, Lq, Lk)
     if bias is not None:
         # Clamp so that a -inf bias cannot create an all -inf row (softmax of that is NaN).
         logits = jnp.maximum(logits + bias.astype(f32), _NEG)
@@ -107,7 +109,7 @@ def mha(params: Params, q: jax.Array, kv: jax.Array, n_heads: int, key_mask: jax
         probs = jax.nn.softmax(logits, axis=-1)
     probs = _dropout(k_drop, probs, dropout, deterministic)
 
-    out = jnp.einsum("...hqk,...khd->...qhd", probs.astype(vh.dtype), vh)   # (..., Lq, H, dh)
+    out = mixed_einsum("...hqk,...khd->...qhd", probs.astype(vh.dtype), vh, cdt)   # (..., Lq, H, dh)
     return dense(params["o"], out.reshape(*out.shape[:-2], d_model))
 
 

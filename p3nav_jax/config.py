@@ -26,6 +26,9 @@ class ModelConfig:
     # How convolutions compute (p3nav_jax.layers.CONV_IMPLS; the same function, different speed): im2col matmuls,
     # or XLA's convolution ops (slow kernel gradients on the CPU, see layers.py)
     conv_impl: Literal["im2col", "lax"] = "im2col"
+    # Mixed precision (p3nav_jax.layers.cast_kernels): the dtype of matmuls, convolutions and attention products
+    # (float32 accumulation); parameters, optimiser state, norms, softmax and losses stay float32
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
     # LSS depth bins: uniform over [depth_min, depth_max) metres. Frustum points sit at bin centres; keep those
     # off the BEV cell edges (odd multiples of bev_cell / 2), as 0.125 + 0.25 k here and 0.1875 + 0.375 k in tiny.
     depth_bins: int = 32

@@ -58,6 +58,59 @@ def _kernel(key, shape, fan_in: int, fan_out: int, init: str, gain: float) -> ja
     raise ValueError(f"init must be 'lecun', 'xavier' or 'zeros', got {init!r}")
 
 
+# ------------------------------------------------------------------------------------------- precision
+# Mixed precision (model.compute_dtype): the model entry points cast the matmul and convolution kernels (leaves
+# named 'w' of rank >= 2) to the compute dtype once (`cast_kernels`); the primitives below then cast their
+# activation input to the kernel's dtype and accumulate and return float32, so every other operation (biases,
+# norms, softmax, the losses) and the parameters, gradients and optimiser state stay float32. float32 leaves
+# the parameters and the primitives' arithmetic exactly as without it.
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
+def check_compute_dtype(dtype: str) -> None:
+    if dtype not in COMPUTE_DTYPES:
+        raise ValueError(f"model.compute_dtype must be one of {COMPUTE_DTYPES}, got {dtype!r}")
+
+
+def cast_kernels(params: Params, dtype: str) -> Params:
+    """params with every floating leaf named 'w' of rank >= 2 cast to `dtype` (one of COMPUTE_DTYPES); the
+    identity for float32. Differentiable: the gradient reaches the float32 leaves as float32."""
+    check_compute_dtype(dtype)
+    if dtype == "float32":
+        return params
+    target = jnp.dtype(dtype)
+
+    def cast(path, x):
+        named_w = bool(path) and getattr(path[-1], "key", None) == "w"
+        floating = jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != target
+        return x.astype(target) if named_w and floating and x.ndim >= 2 else x
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
+def _low(dtype) -> bool:
+    return jnp.dtype(dtype).itemsize < 4 and jnp.issubdtype(dtype, jnp.floating)
+
+
+def mixed_einsum(spec: str, a: jax.Array, b: jax.Array, dtype) -> jax.Array:
+    """einsum(spec, a, b) with both operands in `dtype` and float32 accumulation and result when `dtype` is a
+    16-bit float; the plain einsum otherwise."""
+    if _low(dtype):
+        return jnp.einsum(spec, a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+    return jnp.einsum(spec, a, b)
+
+
+def kernel_einsum(spec: str, x: jax.Array, w: jax.Array) -> jax.Array:
+    """einsum of an activation with a kernel, in the kernel's dtype (`cast_kernels`), accumulated in float32."""
+    return mixed_einsum(spec, x, w, w.dtype)
+
+
+def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x (..., d_in) @ w (d_in, d_out) in w's dtype, accumulated in float32 (`kernel_einsum`)."""
+    if _low(w.dtype):
+        return jnp.matmul(x.astype(w.dtype), w, preferred_element_type=jnp.float32)
+    return x @ w
+
+
 # ----------------------------------------------------------------------------------------------- dense
 def dense_init(key, d_in: int, d_out: int, *, init: str = "lecun", gain: float = 1.0, bias: bool = True) -> Params:
     """Kernel (d_in, d_out) and bias (d_out,)."""
@@ -69,7 +122,7 @@ def dense_init(key, d_in: int, d_out: int, *, init: str = "lecun", gain: float =
 
 def dense(params: Params, x: jax.Array) -> jax.Array:
     """(..., d_in) -> (..., d_out)."""
-    y = x @ params["w"]
+    y = matmul(x, params["w"])
     return y + params["b"] if "b" in params else y
 
 
@@ -144,6 +197,16 @@ _DIMS = ("NHWC", "HWIO", "NHWC")
 CONV_IMPLS = ("im2col", "lax")
 
 
+def _as_kernel(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x cast to a 16-bit kernel's dtype (XLA's convolutions take one operand dtype); unchanged otherwise."""
+    return x.astype(w.dtype) if _low(w.dtype) else x
+
+
+def _acc(w: jax.Array):
+    """The convolutions' accumulation / result dtype: float32 for a 16-bit kernel, XLA's default otherwise."""
+    return jnp.float32 if _low(w.dtype) else None
+
+
 def _check_conv(impl: str, padding: str):
     if impl not in CONV_IMPLS:
         raise ValueError(f"convolution impl must be one of {CONV_IMPLS}, got {impl!r}")
@@ -159,7 +222,7 @@ def _correlate(xp: jax.Array, w: jax.Array, out_hw: tuple[int, int], stride: int
     (oh, ow), s = out_hw, stride
     cols = jnp.concatenate([xp[:, i:i + (oh - 1) * s + 1:s, j:j + (ow - 1) * s + 1:s]
                             for i in range(kh) for j in range(kw)], -1)
-    return jnp.einsum("nhwk,ko->nhwo", cols, w.reshape(kh * kw * ci, co))
+    return kernel_einsum("nhwk,ko->nhwo", cols, w.reshape(kh * kw * ci, co))
 
 
 def conv2d_init(key, kh: int, kw: int, c_in: int, c_out: int, *, init: str = "lecun", gain: float = 1.0) -> Params:
@@ -175,7 +238,8 @@ def conv2d(params: Params, x: jax.Array, stride: int = 1, padding: str = "SAME",
     _check_conv(impl, padding)
     w = params["w"]
     if impl == "lax":
-        return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=_DIMS) + params["b"]
+        return jax.lax.conv_general_dilated(_as_kernel(x, w), w, (stride, stride), padding, dimension_numbers=_DIMS,
+                                            preferred_element_type=_acc(w)) + params["b"]
     (kh, kw), (h, wd) = w.shape[:2], x.shape[1:3]
     if padding == "SAME":
         oh, ow = -(-h // stride), -(-wd // stride)
@@ -211,8 +275,8 @@ def conv_transpose2d(params: Params, x: jax.Array, stride: int = 2, padding: str
     _check_conv(impl, padding)
     w = params["w"]
     if impl == "lax":
-        return jax.lax.conv_transpose(x, w[::-1, ::-1], (stride, stride), padding,
-                                      dimension_numbers=_DIMS) + params["b"]
+        return jax.lax.conv_transpose(_as_kernel(x, w), w[::-1, ::-1], (stride, stride), padding,
+                                      dimension_numbers=_DIMS, preferred_element_type=_acc(w)) + params["b"]
     kh, kw, ci, co = w.shape
     s = stride
     mh, mw = -(-kh // s), -(-kw // s)

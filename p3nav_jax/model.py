@@ -7,7 +7,9 @@
 
 `agent_step` is the composition of three public functions, which pretraining, fine-tuning and evaluation call
 directly where they need to hold something apart (fine-tuning keeps the frozen `perceive` outside the gradient,
-pretraining rematerialises `perceive` + `plan` per step, teacher forcing picks the node itself):
+pretraining perceives all poses of a mini-batch at once and scans `plan`, teacher forcing picks the node itself).
+Each casts the matmul kernels to cfg.compute_dtype (`layers.cast_kernels`; a no-op for float32 or for kernels a
+caller cast already):
  1. `perceive`: Model I (`perception.perceive_and_predict`) -> Features (candidates in the agent frame).
  2. `plan`: the planner inputs (end-to-end, or the modular re-encoding) and node embeddings; the graph memory
     (`graph_memory.graph_step`, vmapped) localises the agent at obs.pose and merges / inserts the candidates
@@ -36,7 +38,7 @@ from .config import ModelConfig
 from .fusion import select_action
 from .graph_memory import STOP, GraphMemory, commit, graph_step, init_graphs, shortest_path
 from .geometry import to_world_frame
-from .layers import Params, init_program, split_key
+from .layers import Params, cast_kernels, init_program, split_key
 from .observation import Observation
 from .perception import Features, perceive_and_predict, perception_init
 from .planner import (PlannerScores, embedding_dim, node_embeddings, planner_init, planner_inputs, planner_scores,
@@ -125,6 +127,7 @@ def encode_instruction(params: Params, tokens: jax.Array, mask: jax.Array, cfg: 
                        train: bool = False) -> Instruction:
     """tokens, mask (B, L) (`text.tokenize`) -> Instruction (text encoder output and the planner's T')."""
     rate = cfg.dropout if (train and key is not None) else 0.0
+    params = cast_kernels(params, cfg.compute_dtype)
     hidden = text_lib.encode(params["text"], tokens, mask, key=key if train else None, dropout_rate=rate)
     return Instruction(hidden=hidden, mask=jnp.asarray(mask) > 0, feats=project_text(params["planner"], hidden))
 
@@ -153,7 +156,20 @@ def _check_obs(obs: Observation, text: Instruction, state: AgentState) -> int:
 # ------------------------------------------------------------------------------------------- step
 def perceive(params: Params, obs: Observation, cfg: ModelConfig, *, key=None, train: bool = False) -> Features:
     """Step 1, Model I on one batch of observations -> Features. params: the whole tree (`init`)."""
-    return perceive_and_predict(params["perception"], obs, cfg, key=key, train=train)
+    return perceive_and_predict(cast_kernels(params["perception"], cfg.compute_dtype), obs, cfg, key=key,
+                                train=train)
+
+
+def _og(params: Params, inputs, text: Instruction, cfg: ModelConfig, key, train: bool) -> jax.Array:
+    return og_logits(params["heads"]["og"], inputs.obj, text.feats, text.mask, cfg, key=key, train=train)
+
+
+def ground_objects(params: Params, feats: Features, text: Instruction, cfg: ModelConfig, *, key=None,
+                   train: bool = False) -> jax.Array:
+    """The OG logits (B, N_o) `plan` gives for these features (they do not depend on the graph memory), for
+    callers that need them at one step only. key: the OG head's own dropout key (`plan` splits its own)."""
+    params = cast_kernels(params, cfg.compute_dtype)
+    return _og(params, planner_inputs(params["planner"], feats, cfg), text, cfg, key, train)
 
 
 def plan(params: Params, agent_state: AgentState, feats: Features, pose: jax.Array, text: Instruction,
@@ -162,6 +178,7 @@ def plan(params: Params, agent_state: AgentState, feats: Features, pose: jax.Arr
     OG head (its logits are zeros; fine-tuning does not train it). The action fields of the output are
     placeholders until `act`."""
     k_pl, k_og = split_key(key, 2)
+    params = cast_kernels(params, cfg.compute_dtype)
     pose = pose.astype(jnp.float32)
     inputs = planner_inputs(params["planner"], feats, cfg)
     here_emb, cand_emb = node_embeddings(inputs, cfg)
@@ -170,10 +187,7 @@ def plan(params: Params, agent_state: AgentState, feats: Features, pose: jax.Arr
     graph, cand_node = step(agent_state.graph, pose[:, :2], here_emb, cand_world, inputs.cand_mask, cand_emb)
     scores = planner_scores(params["planner"], inputs, graph, cand_node, pose, text.feats, text.mask, cfg, key=k_pl,
                             train=train)
-    if with_og:
-        og = og_logits(params["heads"]["og"], inputs.obj, text.feats, text.mask, cfg, key=k_og, train=train)
-    else:
-        og = jnp.zeros(feats.obj.shape[:2])
+    og = _og(params, inputs, text, cfg, k_og, train) if with_og else jnp.zeros(feats.obj.shape[:2])
     b, n = pose.shape[0], graph.valid.shape[-1]
     out = StepOutput(features=feats, scores=scores, cand_world=cand_world, cand_mask=inputs.cand_mask,
                      cand_node=cand_node, cur_node=graph.cur, og_logits=og,

@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .layers import dense, embedding, init_program, layer_norm, layer_norm_init, scan_layers
+from .layers import (dense, embedding, init_program, kernel_einsum, layer_norm, layer_norm_init, matmul, mixed_einsum,
+                     scan_layers)
 
 Params = dict
 
@@ -172,10 +173,11 @@ def _self_attention(p: Params, x, key_bias, probs_noise, rate: float):
     heads, dh = p["o"]["w"].shape[:2]
     split = lambda t: t.reshape(n, l, heads, dh)
     q, k, v = (split(dense(p[name], x)) for name in ("q", "k", "v"))
-    scores = jnp.einsum("nqhc,nkhc->nhqk", q, k) / math.sqrt(dh) + key_bias
+    cdt = p["q"]["w"].dtype                           # compute dtype (layers.cast_kernels); softmax in float32
+    scores = mixed_einsum("nqhc,nkhc->nhqk", q, k, cdt) / math.sqrt(dh) + key_bias
     probs = _drop(jax.nn.softmax(scores, axis=-1), probs_noise, rate)
-    ctx = jnp.einsum("nhqk,nkhc->nqhc", probs, v)
-    return jnp.einsum("nqhc,hcd->nqd", ctx, p["o"]["w"]) + p["o"]["b"]
+    ctx = mixed_einsum("nhqk,nkhc->nqhc", probs, v, cdt)
+    return kernel_einsum("nqhc,hcd->nqd", ctx, p["o"]["w"]) + p["o"]["b"]
 
 
 def _layer(p: Params, x, key_bias, noise: Sequence, rate: float):
@@ -254,7 +256,7 @@ def mlm_logits(params: Params, hidden, word_embeddings=None) -> jax.Array:
     (e.g. params['embeddings']['word']['table']); it is required unless the head has its own decoder."""
     t = layer_norm(params["ln"], jax.nn.gelu(dense(params["transform"], hidden), approximate=False), BERT_LN_EPS)
     if "decoder" in params:
-        return t @ params["decoder"]["w"] + params["bias"]
+        return matmul(t, params["decoder"]["w"]) + params["bias"]
     if word_embeddings is None:
         raise ValueError("mlm_logits: the head is tied (no 'decoder'); pass word_embeddings of shape (V, D)")
     return t @ word_embeddings.T + params["bias"]

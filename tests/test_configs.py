@@ -34,7 +34,7 @@ def test_presets_load():
     tiny, paper = get_config("tiny"), get_config("paper")
     assert isinstance(tiny, Config) and isinstance(paper, Config)
     assert (tiny.name, paper.name) == ("tiny", "paper")
-    assert paper.model == ModelConfig() and paper.optim == OptimConfig()
+    assert paper.model == ModelConfig(compute_dtype="bfloat16") and paper.optim == OptimConfig()
     assert tiny.model.d_model < paper.model.d_model
     with pytest.raises(ConfigError, match="tiny"):  # unknown preset lists the available ones
         get_config("tinny")

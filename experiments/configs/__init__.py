@@ -77,7 +77,8 @@ def derive(base: Config, name: str, **sections) -> Config:
 
 @register("paper")
 def paper() -> Config:
-    return Config(name="paper")
+    # bfloat16 matmuls on the GPU (tensor cores); the presets derived from paper inherit it
+    return Config(name="paper", model=ModelConfig(compute_dtype="bfloat16"))
 
 
 @register("tiny")

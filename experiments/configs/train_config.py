@@ -45,6 +45,11 @@ class TrainConfig:
     expert_stop_radius: float = 1.5      # the expert says STOP within this geodesic distance of the goal
     max_hops: int = 8                    # graph hops executed per planning step (continuous and discrete)
     remat: bool = True                   # jax.checkpoint around every planning step (memory bound)
+    # How a pretraining step lays out its T planning steps (experiments.make_train): "packed" renders and perceives
+    # every valid pose of the mini-batch in one batch and scans only the planner; "scan" renders, perceives and
+    # plans inside one scan over all T steps, padding included (the earlier program; the same losses)
+    pretrain_layout: Literal["packed", "scan"] = "packed"
+    perceive_chunk: int = 0              # packed: poses per rematerialised perception chunk (0: all at once)
     compile_ahead: bool = True           # compile the fine-tuning step and the evaluation program in a worker
                                          # thread while pretraining compiles and runs (experiments.train)
     # XLA debug options for compiling the two steps, comma-separated KEY=VALUE ('' = XLA's defaults), e.g.

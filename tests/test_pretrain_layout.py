@@ -1,0 +1,154 @@
+"""The packed pretraining layout (`train.pretrain_layout = "packed"`, `experiments.pose_packing`) against the scan
+layout it replaces: the packing indices against a NumPy reference, and on `tiny` the same path sums (everything
+the pretraining loss reads of the replayed paths) and the same gradients of them.
+
+Precision: the comparison runs in float32. The model is not float64-clean (the graph memory keeps float32 state,
+so a float64 run fails its scan's carry types), and both layouts compute the same per-pose functions over
+differently shaped batches, so they differ only by float32 rounding (XLA sums and tiles differently):
+~1e-7 relative on losses and on most gradient leaves; leaves whose gradient is itself rounding noise (the
+attention key biases, exactly 0 in exact arithmetic) are compared against the gradient's overall scale.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from experiments.pose_packing import pack_indices, pack_size
+
+ROOT = Path(__file__).resolve().parent.parent
+BF16_RTOL = 5e-2
+
+
+# ---------------------------------------------------------------------------------------------- packing
+@given(st.lists(st.integers(1, 6), min_size=1, max_size=4), st.integers(1, 6), st.integers(0, 3))
+def test_pack_indices_against_numpy(lengths, steps, extra):
+    n = np.minimum(np.array(lengths), steps)
+    b = len(lengths)
+    valid = np.arange(steps)[:, None] < n[None]                                 # (T, B) prefixes
+    size = int(valid.sum()) + extra
+    pk = jax.tree_util.tree_map(np.asarray, pack_indices(jnp.asarray(valid), size))
+    want = [(t, e) for t in range(steps) for e in range(b) if valid[t, e]]     # row-major (t, b)
+    k = len(want)
+    assert pk.ok.tolist() == [True] * k + [False] * extra
+    assert list(zip(pk.step[:k].tolist(), pk.episode[:k].tolist())) == want
+    assert (pk.src[:k] == pk.step[:k] * b + pk.episode[:k]).all()
+    for t in range(steps):
+        for e in range(b):
+            s = pk.slot[t, e]
+            assert pk.ok[s] and (pk.step[s], pk.episode[s]) == (min(t, n[e] - 1), e)
+    assert pack_size(b, steps, int(max(lengths))) >= valid.sum()
+
+
+def test_pack_size_is_the_path_bound():
+    assert pack_size(12, 15, 7) == 84 and pack_size(12, 5, 7) == 60
+
+
+# ------------------------------------------------------------------------------------ layouts on tiny
+def _readout(sums, w):
+    """A scalar touching every field of PathSums (fixed random weights w), so its gradient checks them all."""
+    total = sum(c * sums.inter_sum[k] for c, k in zip(w["inter"], sorted(sums.inter_sum)))
+    total += sum(c * sums.sap_sum[k] for c, k in zip(w["sap"], sorted(sums.sap_sum))) + 0.1 * sums.sap_n
+    for name in ("bev_pick", "og_last", "objw_last", "objl_last"):
+        total += (w[name] * getattr(sums, name)).sum()
+    return total
+
+
+class _Setup(NamedTuple):
+    cfg: object
+    data: object
+    episode: object
+    extras: object
+    keys: tuple
+    weights: dict
+
+
+@pytest.fixture(scope="module")
+def inputs(tiny_params):
+    from experiments import build_dataset as bd
+    from experiments.configs import get_config
+    from experiments.make_train import make_train
+    from experiments.train_data import episode_batch, load_train_data
+    # 9 steps > the paths' 7 points: the packed layout also drops the steps no episode reaches
+    cfg = get_config("tiny", ["train.pretrain_max_steps=9", f"train.data_root={ROOT / 'data'}"])
+    bd.build(cfg, out_root=cfg.train.data_root, progress=False)
+    data = jax.tree_util.tree_map(jnp.asarray, load_train_data(cfg))
+    lengths = np.asarray(data.ref_mask).sum(1)
+    idx = jnp.asarray([int(np.argmin(lengths)), int(np.argmax(lengths))], jnp.int32)   # padding in one episode
+    assert lengths.min() < lengths.max() == data.ref_mask.shape[1] < cfg.train.pretrain_max_steps
+    episode, extras = episode_batch(data, idx)
+    keys = tuple(jax.random.split(jax.random.key(3), 4))
+    fns = make_train(cfg, text_params=tiny_params["text"])
+    shapes = jax.eval_shape(fns.path_sums, tiny_params, episode, extras, data.tables, keys)
+    rng = np.random.default_rng(0)
+    w = {"inter": rng.normal(size=len(shapes.inter_sum)), "sap": rng.normal(size=len(shapes.sap_sum)),
+         **{k: jnp.asarray(rng.normal(size=getattr(shapes, k).shape), jnp.float32)
+            for k in ("bev_pick", "og_last", "objw_last", "objl_last")}}
+    return _Setup(cfg, data, episode, extras, keys, w)
+
+
+def _run(su: _Setup, params, layout: str, dtype: str = "float32"):
+    """((readout, PathSums), gradient of the readout) of one program on the host."""
+    from experiments.make_train import make_train
+    from p3nav_jax.layers import cheap_jit
+    c = dataclasses.replace(su.cfg, train=dataclasses.replace(su.cfg.train, pretrain_layout=layout),
+                            model=dataclasses.replace(su.cfg.model, compute_dtype=dtype))
+    fns = make_train(c, text_params=params["text"])
+
+    def f(p):
+        sums = fns.path_sums(p, su.episode, su.extras, su.data.tables, su.keys)
+        return _readout(sums, su.weights), sums
+    # XLA's cheap code generation (every program here alike): they compile some 3x faster
+    return jax.device_get(cheap_jit(jax.value_and_grad(f, has_aux=True))(params))
+
+
+@pytest.fixture(scope="module")
+def layouts(inputs, tiny_params):
+    return {layout: _run(inputs, tiny_params, layout) for layout in ("scan", "packed")}
+
+
+def test_packed_layout_gives_the_scan_layouts_path_sums(layouts):
+    (v0, s0), _ = layouts["scan"]
+    (v1, s1), _ = layouts["packed"]
+    assert float(s0.n_valid) == float(s1.n_valid) < 2 * 7
+    for name in ("inter_sum", "sap_sum"):
+        for k in getattr(s0, name):
+            np.testing.assert_allclose(getattr(s1, name)[k], getattr(s0, name)[k], rtol=2e-6, err_msg=k)
+    np.testing.assert_allclose(s1.sap_n, s0.sap_n, rtol=0)
+    for name in ("bev_pick", "og_last", "objw_last", "objl_last"):
+        a, b = getattr(s0, name), getattr(s1, name)
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * np.abs(a).max(), err_msg=name)
+    np.testing.assert_allclose(v1, v0, rtol=2e-6)
+
+
+def test_packed_layout_gives_the_scan_layouts_gradients(layouts):
+    _, g0 = layouts["scan"]
+    _, g1 = layouts["packed"]
+    flat0 = jax.tree_util.tree_leaves_with_path(g0)
+    flat1 = jax.tree_util.tree_leaves(g1)
+    scale = max(float(np.abs(a).max()) for _, a in flat0)
+    assert scale > 0
+    moved = 0
+    for (path, a), b in zip(flat0, flat1):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * scale, err_msg=jax.tree_util.keystr(path))
+        moved += bool(np.abs(a).max() > 1e-3 * scale)
+    assert moved > len(flat0) // 2          # most leaves carry a real gradient: the comparison is not vacuous
+
+
+def test_bfloat16_path_sums_are_close_to_float32(inputs, tiny_params, layouts):
+    """model.compute_dtype = bfloat16 (matmul operands with 8 significant bits, float32 accumulation, norms,
+    softmax and losses) against float32, the same packed program otherwise: every intermediate loss and SAP sum
+    within BF16_RTOL (a few bfloat16 roundings, 2^-8 each, through the trunk's ~20 matmul layers)."""
+    (_, s32), _ = layouts["packed"]
+    (_, s16), g16 = _run(inputs, tiny_params, "packed", "bfloat16")
+    for name in ("inter_sum", "sap_sum"):
+        for k, v in getattr(s32, name).items():
+            np.testing.assert_allclose(getattr(s16, name)[k], v, rtol=BF16_RTOL, err_msg=k)
+    assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(g16))
+    assert any(float(getattr(s16, n)[k]) != float(v) for n in ("inter_sum",) for k, v in s32.inter_sum.items())
