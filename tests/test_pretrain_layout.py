@@ -4,9 +4,14 @@ the pretraining loss reads of the replayed paths) and the same gradients of them
 
 Precision: the comparison runs in float32. The model is not float64-clean (the graph memory keeps float32 state,
 so a float64 run fails its scan's carry types), and both layouts compute the same per-pose functions over
-differently shaped batches, so they differ only by float32 rounding (XLA sums and tiles differently):
-~1e-7 relative on losses and on most gradient leaves; leaves whose gradient is itself rounding noise (the
-attention key biases, exactly 0 in exact arithmetic) are compared against the gradient's overall scale.
+differently shaped batches, so they differ only by float32 rounding (XLA sums and tiles differently): the path
+sums within 2e-6 relative, every gradient leaf within 1e-5 relative plus 2e-5 of the gradient's largest entry
+(leaf gradients are float32 sums over ~1e5 terms, accumulated step by step in the scan and all at once in the
+packed batch). Both programs compile with XLA's default options: with the cheap code generation (`cheap_jit`)
+the planner heads' gradients of the two layouts differed by as much as their own size, while the values agreed.
+
+Cost: three programs of the whole replay (two with gradients), the dearest compiles of the suite after the
+training steps.
 """
 from __future__ import annotations
 
@@ -152,8 +157,10 @@ def test_packed_layout_gives_the_scan_layouts_gradients(layouts):
               for (p, a), b in zip(flat0, flat1)}
     worst = sorted(excess.items(), key=lambda kv: -kv[1])[:8]
     assert worst[0][1] <= GRAD_ATOL, worst
-    moved = sum(bool(np.abs(a).max() > 1e-3 * scale) for _, a in flat0)
-    assert moved > len(flat0) // 2          # most leaves carry a real gradient: the comparison is not vacuous
+    # not vacuous: ~90 of the 453 leaves carry more than 1e-3 of the scale (the MLM head and most of the text
+    # encoder get nothing from the path sums), and the planner's gradient is not zero
+    assert sum(bool(np.abs(a).max() > 1e-3 * scale) for _, a in flat0) > 50
+    assert max(float(np.abs(a).max()) for a in jax.tree_util.tree_leaves(g0["planner"])) > 0
 
 
 def test_bfloat16_path_sums_are_close_to_float32(inputs, tiny_params, layouts):
