@@ -68,6 +68,12 @@ class RenderConfig:
     max_depth: float = 10.0
     min_depth: float = 0.0              # depth is clipped to [min_depth, max_depth] (RxR-CE: 0.5, 5.0)
     views_per_pass: int = 1             # views ray-cast together (lax.map over the rest; 0 = all): bounds memory
+    # tiled: per-tile frustum culling, each tile tests only its nearest candidates per geom type (exact, with a
+    # full-list fallback for tiles the candidates cannot decide); dense: every ray against every slot
+    caster: Literal["tiled", "dense"] = "tiled"
+    tile_size: int = 8                  # tiles of tile_size x tile_size pixels (a divisor of height/width if not)
+    tile_candidates: tuple[int, int, int, int] = (32, 4, 4, 4)   # per tile: boxes, spheres, capsules, ellipsoids
+    fallback_tiles: int = 8             # undecided tiles re-cast against every geom per loop iteration
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,9 @@ class EnvConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     mode: Literal["continuous", "discrete"] = "continuous"
+    # mjx: the capsule is a MuJoCo body stepped by mjx.step; kinematic: it slides along obstacles by geometric
+    # push-out (envs_mjx.kinematic), as VLN-CE's navmesh agent does
+    physics: Literal["mjx", "kinematic"] = "mjx"
     success_distance: float = 3.0
     max_episode_steps: int = 500        # VLN-CE: an episode ends after 500 low-level actions
 

@@ -106,9 +106,10 @@ _HIT = {_PLANE: _hit_plane, _SPHERE: _hit_sphere, _CAPSULE: _hit_capsule, _ELLIP
         _BOX: _hit_box}
 
 
-def _min_argmin(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(min, first argmin) over the last axis of (R, G) in one variadic reduction (one pass, fusable)."""
-    idx = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
+def _min_argmin(x: jax.Array, idx: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """(min, first argmin) over the last axis of (R, G) in one variadic reduction (one pass, fusable). With
+    idx (broadcastable to x) the second result is idx at the minimum, ties going to the smallest idx."""
+    idx = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1) if idx is None else jnp.broadcast_to(idx, x.shape)
 
     def pick(a, b):
         (va, ia), (vb, ib) = a, b
@@ -161,8 +162,7 @@ def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Arr
     if np.any(keep & (gtype == _MESH)):
         raise ValueError("m.geom_type: cast_rays handles plane, sphere, capsule, ellipsoid and box geoms; "
                          "this model has meshes (use mjx.ray)")
-    visible = (m.geom_matid != -1) | (m.geom_rgba[:, 3] != 0)
-    visible &= (m.geom_matid == -1) | (m.mat_rgba[m.geom_matid, 3] != 0)
+    visible = visible_geoms(m)
 
     o = [origins[:, None, k] for k in range(3)]
     v = [directions[:, None, k] for k in range(3)]
@@ -174,20 +174,43 @@ def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Arr
             continue
         sel = _index(ids)
         xpos, xmat, size = d.geom_xpos[sel], d.geom_xmat[sel], m.geom_size[sel]
-        # ray in each geom's frame: xmat^T (pnt - xpos), xmat^T vec, per (ray, geom) pair
         dp = [o[k] - xpos[None, :, k] for k in range(3)]
-        lp = [sum(dp[i] * xmat[None, :, i, j] for i in range(3)) for j in range(3)]
-        lv = [sum(v[i] * xmat[None, :, i, j] for i in range(3)) for j in range(3)]
-        s = [size[None, :, k] for k in range(3)]
-        dist = _HIT[t](s, lp, lv)
+        dist = type_hits(t, dp, v, xmat[None], size[None])
         dist = jnp.where(visible[sel][None, :], dist, jnp.inf)
         dmin, arg = _min_argmin(dist)
         gid = jnp.asarray(ids, jnp.int32)[arg]
-        better = dmin < best_d      # strict: an earlier type wins ties, as in mjx.ray
-        best_d = jnp.where(better, dmin, best_d)
-        best_id = jnp.where(better, gid, best_id)
+        best_d, best_id = merge_type(best_d, best_id, dmin, gid)
+    return finish_hits(best_d, best_id, origins.dtype)
+
+
+def visible_geoms(m: mjx.Model) -> jax.Array:
+    """(ngeom,) bool: mjx.ray's alpha / material test (alpha-0 geoms without a material are invisible)."""
+    visible = (m.geom_matid != -1) | (m.geom_rgba[:, 3] != 0)
+    return visible & ((m.geom_matid == -1) | (m.mat_rgba[m.geom_matid, 3] != 0))
+
+
+def type_hits(t: int, dp, v, xmat, size) -> jax.Array:
+    """Ray parameters of hits on geoms of type t (inf on a miss), elementwise over broadcast shapes.
+
+    dp: 3 arrays, world ray origin minus geom centre; v: 3 arrays, world ray direction; xmat (..., 3, 3) and
+    size (..., 3) broadcast against them. The ray goes into each geom's frame as xmat^T dp, xmat^T v, summed
+    in mjx.ray's order."""
+    lp = [sum(dp[i] * xmat[..., i, j] for i in range(3)) for j in range(3)]
+    lv = [sum(v[i] * xmat[..., i, j] for i in range(3)) for j in range(3)]
+    return _HIT[t]([size[..., k] for k in range(3)], lp, lv)
+
+
+def merge_type(best_d, best_id, dmin, gid):
+    """The running nearest hit after one more geom type (types in _RAY_TYPE_ORDER): strictly nearer only, so
+    an earlier type wins ties, as in mjx.ray."""
+    better = dmin < best_d
+    return jnp.where(better, dmin, best_d), jnp.where(better, gid, best_id)
+
+
+def finish_hits(best_d, best_id, dtype):
+    """mjx.ray's miss convention: (-1, -1) where nothing was hit."""
     miss = jnp.isinf(best_d)
-    return jnp.where(miss, -1.0, best_d).astype(origins.dtype), jnp.where(miss, -1, best_id)
+    return jnp.where(miss, -1.0, best_d).astype(dtype), jnp.where(miss, -1, best_id)
 
 
 def cast_rays_reference(m: mjx.Model, d: mjx.Data, origins, directions, bodyexclude=-1):
@@ -233,8 +256,7 @@ def panorama_rays(render_cfg: RenderConfig) -> np.ndarray:
     elevation 0, horizontal field of view hfov_deg, square pixels through pixel centres. Each direction has
     a forward (camera-axis) component of exactly 1, so a ray parameter t is the z-depth."""
     c = render_cfg
-    if c.num_views < 1 or c.height < 1 or c.width < 1 or not (0 < c.hfov_deg < 180):
-        raise ValueError(f"RenderConfig: need num_views, height, width >= 1 and 0 < hfov_deg < 180, got {c}")
+    check_render_config(c)
     tx = np.tan(np.radians(c.hfov_deg) / 2)
     ty = tx * c.height / c.width
     u = (2 * (np.arange(c.width) + 0.5) / c.width - 1) * tx          # right
@@ -246,6 +268,61 @@ def panorama_rays(render_cfg: RenderConfig) -> np.ndarray:
     dirs = (fwd[:, None, None] + u[None, None, :, None] * right[:, None, None]
             + w[None, :, None, None] * up)
     return dirs.reshape(-1, 3).astype(np.float32)
+
+
+def check_render_config(c: RenderConfig):
+    """ValueError naming the RenderConfig field that cannot be rendered (before any tracing)."""
+    if c.num_views < 1 or c.height < 1 or c.width < 1 or not (0 < c.hfov_deg < 180):
+        raise ValueError(f"RenderConfig: need num_views, height, width >= 1 and 0 < hfov_deg < 180, got {c}")
+    per = c.views_per_pass if 0 < c.views_per_pass < c.num_views else c.num_views
+    if c.num_views % per:
+        raise ValueError(f"RenderConfig.views_per_pass = {c.views_per_pass}: must divide num_views = {c.num_views}")
+    if c.caster not in ("tiled", "dense"):
+        raise ValueError(f"RenderConfig.caster: expected 'tiled' or 'dense', got {c.caster!r}")
+    if c.caster == "tiled":
+        t = tuple(c.tile_candidates)
+        if len(t) != 4 or not all(isinstance(x, (int, np.integer)) and x >= 1 for x in t):
+            raise ValueError(f"RenderConfig.tile_candidates: expected 4 ints >= 1 (boxes, spheres, capsules, "
+                             f"ellipsoids), got {c.tile_candidates}")
+        if c.tile_size < 1 or c.fallback_tiles < 1:
+            raise ValueError(f"RenderConfig.tile_size, fallback_tiles: expected ints >= 1, got {c.tile_size}, "
+                             f"{c.fallback_tiles}")
+    return per
+
+
+def cast_panorama(m: mjx.Model, d: mjx.Data, origin: jax.Array, dirs: jax.Array, c: RenderConfig,
+                  bodyexclude: int = -1, with_fallback: bool = False):
+    """(dist (R,), geom_id (R,)) of the panorama's rays dirs (R = K*H*W, 3) from origin (3,), equal to
+    `cast_rays`: RenderConfig.caster 'dense' tests every ray against every geom, 'tiled' uses
+    `envs_mjx.ray_tiles` (culled per tile, exact). views_per_pass views at a time (lax.map over the rest) bound
+    the intermediates. with_fallback: also () int32, the tiles the tiled caster re-cast in full (0 if dense)."""
+    per = check_render_config(c)
+    k = c.num_views
+    if c.caster == "tiled":
+        from . import ray_tiles
+        th, tw = ray_tiles.tile_shape(c.height, c.width, c.tile_size)
+        tiles = ray_tiles.to_tiles(dirs, k, c.height, c.width, th, tw)
+
+        def one(tdirs):
+            return ray_tiles.cast_tiles(m, d, origin, tdirs, tuple(c.tile_candidates), c.fallback_tiles, bodyexclude)
+    else:
+        tiles = dirs.reshape(k, -1, 3)
+
+        def one(vdirs):
+            r = vdirs.reshape(-1, 3)
+            dist, gid = cast_rays(m, d, jnp.broadcast_to(origin, r.shape), r, bodyexclude=bodyexclude)
+            return dist, gid, jnp.int32(0)
+    if per == k:
+        dist, gid, fb = one(tiles)
+    else:
+        chunks = tiles.reshape(k // per, -1, *tiles.shape[1:])
+        dist, gid, fb = jax.lax.map(one, chunks)
+        dist, gid, fb = dist.reshape(-1, *tiles.shape[1:-1]), gid.reshape(-1, *tiles.shape[1:-1]), jnp.sum(fb)
+    if c.caster == "tiled":
+        dist = ray_tiles.from_tiles(dist, k, c.height, c.width, th, tw)
+        gid = ray_tiles.from_tiles(gid, k, c.height, c.width, th, tw)
+    dist, gid = dist.reshape(-1), gid.reshape(-1)
+    return (dist, gid, fb) if with_fallback else (dist, gid)
 
 
 def _texture(p: jax.Array) -> jax.Array:
@@ -298,16 +375,7 @@ def render_panorama(m: mjx.Model, d: mjx.Data, pose: jax.Array, render_cfg: Rend
     dirs = jnp.stack([cy * local[:, 0] - sy * local[:, 1], sy * local[:, 0] + cy * local[:, 1], local[:, 2]], -1)
     origin = jnp.stack([pose[0], pose[1], jnp.asarray(camera_height, pose.dtype)])
     origins = jnp.broadcast_to(origin, dirs.shape)
-    per = c.views_per_pass if 0 < c.views_per_pass < k else k
-    if k % per:
-        raise ValueError(f"RenderConfig.views_per_pass = {c.views_per_pass}: must divide num_views = {k}")
-    if per == k:
-        dist, gid = cast_rays(m, d, origins, dirs, bodyexclude=bodyexclude)
-    else:
-        # a few views per pass bound the (rays, geoms) intermediates XLA keeps (batch x rays x geoms floats)
-        chunks = (origins.reshape(k // per, -1, 3), dirs.reshape(k // per, -1, 3))
-        dist, gid = jax.lax.map(lambda od: cast_rays(m, d, od[0], od[1], bodyexclude=bodyexclude), chunks)
-        dist, gid = dist.reshape(-1), gid.reshape(-1)
+    dist, gid = cast_panorama(m, d, origin, dirs, c, bodyexclude)
     rgb = shade(m, d, origins, dirs, dist, gid)
     depth = jnp.where(gid >= 0, dist, c.max_depth)
     depth = jnp.clip(depth, c.min_depth, c.max_depth)

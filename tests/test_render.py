@@ -171,6 +171,75 @@ def test_misses_and_parked_slots_invisible(templates, casters):
     assert np.all(ids == -1)
 
 
+# ------------------------------------------------------------------------------------- tiled caster
+TILED = RenderConfig(num_views=4, height=16, width=16)      # 4 x 16 x 16 = NRAYS rays, 16 tiles of 8 x 8
+
+
+def _tiled_panorama(cfg: RenderConfig, body: int):
+    """jitted (model, data, origin (3,), yaw) -> (dist, ids, tiles re-cast in full, world directions)."""
+    from p3nav_jax.layers import cheap_jit
+    local = jnp.asarray(render.panorama_rays(cfg))
+
+    def fn(m, d, origin, yaw):
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        dirs = jnp.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], -1)
+        dist, ids, fallback = render.cast_panorama(m, d, origin, dirs, cfg, body, with_fallback=True)
+        return dist, ids, fallback, dirs
+    return cheap_jit(fn)
+
+
+def test_tiled_caster_equals_mjx_ray(templates, casters):
+    """Panoramas from free space (navigation-graph viewpoints of generated houses, random yaw and camera height)
+    through the tiled caster against vmapped mjx.ray at full float32 matmul precision: every id equal, depths
+    within 1e-4. With one candidate per type most tiles cannot be decided and go through the full-list
+    fallback: still exact. On CPU this checks 6 x 1024 rays; `python -m experiments.bench env --check-rays
+    1000000` runs the same comparison over a million panorama rays (its JSON: check.ids_equal)."""
+    from envs_mjx import navgraph as ng
+    _, ref = casters
+    template = templates["tiny"]
+    body = mjcf.agent_ids(template)["body"]
+    rng = np.random.default_rng(5)
+    fallbacks = {}
+    for cand, seeds in (((32, 4, 4, 4), (0, 1)), ((1, 1, 1, 1), (0,))):
+        fn = _tiled_panorama(dataclasses.replace(TILED, tile_candidates=cand), body)
+        for seed in seeds:
+            scene = _house(seed)
+            g = ng.build_navgraph(scene, 0.1)
+            vp = g.viewpoints[g.vp_mask]
+            m, d = scene_model(scene, template, agent_pose=(*vp[0], 0.0))
+            for i in rng.choice(len(vp), 2, replace=False):
+                origin = np.array([*vp[i], rng.uniform(0.3, 2.2)], np.float32)
+                dist, ids, fb, dirs = fn(m, d, jnp.asarray(origin), jnp.float32(rng.uniform(-np.pi, np.pi)))
+                dr, idr = _cast(ref, m, d, np.broadcast_to(origin, dirs.shape), np.asarray(dirs), bodyexclude=body)
+                np.testing.assert_array_equal(np.asarray(ids), idr)
+                np.testing.assert_allclose(np.asarray(dist), dr, rtol=1e-4, atol=1e-4)
+                assert (idr >= 0).all() and len(np.unique(idr)) >= 4      # inside a closed house: no misses
+                fallbacks.setdefault(cand, []).append(int(fb))
+    assert max(fallbacks[(1, 1, 1, 1)]) > 8                  # the fallback path ran on most tiles
+    assert min(fallbacks[(32, 4, 4, 4)]) < 16                 # and the candidates decided some tiles alone
+
+
+def test_tile_layout_and_cones():
+    """to_tiles / from_tiles are inverse permutations grouping th x tw pixel blocks; each tile's cone holds its
+    rays (angle to the axis <= half-angle) and |v|max bounds them."""
+    from envs_mjx import ray_tiles
+    k, h, w = 3, 8, 12
+    th, tw = ray_tiles.tile_shape(h, w, 8)
+    assert (th, tw) == (8, 4)
+    idx = np.arange(k * h * w)
+    tiles = np.asarray(ray_tiles.to_tiles(jnp.asarray(idx), k, h, w, th, tw))
+    np.testing.assert_array_equal(np.asarray(ray_tiles.from_tiles(jnp.asarray(tiles), k, h, w, th, tw)), idx)
+    view, row, col = np.unravel_index(tiles, (k, h, w))
+    assert np.all(view == view[:, :1]) and np.all(row // th == row[:, :1] // th) and np.all(col // tw == col[:, :1] // tw)
+    dirs = render.panorama_rays(RenderConfig(num_views=k, height=h, width=w)).astype(np.float64)
+    tdirs = np.asarray(ray_tiles.to_tiles(jnp.asarray(dirs, jnp.float32), k, h, w, th, tw), np.float64)
+    axis, half, vmax = (np.asarray(x, np.float64) for x in ray_tiles.tile_cones(jnp.asarray(tdirs, jnp.float32)))
+    u = tdirs / np.linalg.norm(tdirs, axis=-1, keepdims=True)
+    ang = np.arccos(np.clip(np.einsum("tnk,tk->tn", u, axis), -1, 1))
+    assert np.all(ang <= half[:, None]) and np.all(half < 0.6)
+    np.testing.assert_allclose(vmax, np.linalg.norm(tdirs, axis=-1).max(1), rtol=1e-6)
+
+
 # ----------------------------------------------------------------------------------------- panorama
 def test_panorama_rays_layout():
     cfg = RenderConfig(num_views=6, height=5, width=7, hfov_deg=79.0)
