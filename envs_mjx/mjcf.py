@@ -22,11 +22,11 @@ clearance to the agent.
 
 Collider fixes: importing this module replaces two of mujoco-mjx 3.17's collision functions in its
 dispatch table (`_patch_mjx_colliders`): capsule-box misses contacts beside vertical box edges and
-capsule-ellipsoid (an SDF gradient descent) is off by up to decimetres; see the functions at the end.
+capsule-ellipsoid (an SDF gradient descent) is off by up to decimetres; see the functions at the end. The
+replacement capsule-ellipsoid collider is straight-line code (no loops), so it adds a few fused kernels per
+mjx.step, not a launch per iteration.
 """
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import mujoco
@@ -394,57 +394,20 @@ def _capsule_box_fixed(cap, convex):
     return dist, pos, n
 
 
-def _ellipsoid_closest(p, axes, iters: int = 32):
-    """(closest surface point (3,), signed distance ()) of a point p (3,) to the ellipsoid with semi-axes
-    axes (3,), both in the ellipsoid frame. Bisection on the Lagrange parameter t of the closest point
-    x_i = a_i^2 p_i / (t + a_i^2) (t > 0 outside, -min a_i^2 < t < 0 inside)."""
-    import jax
-    from jax import numpy as jp
-    sign = jp.where(p < 0, -1.0, 1.0)
-    q = jp.abs(p)
-    a2 = axes * axes
-    inside = jp.sum((q / axes) ** 2) < 1.0
-    lo = jp.where(inside, -jp.min(a2) * (1.0 - 1e-4), 0.0)
-    hi = jp.where(inside, 0.0, jp.linalg.norm(q) * jp.max(axes) + 1e-9)
-
-    def bisect(_, lh):
-        lo, hi = lh
-        t = 0.5 * (lo + hi)
-        f = jp.sum((axes * q / (t + a2)) ** 2) - 1.0
-        return jp.where(f > 0, t, lo), jp.where(f > 0, hi, t)
-
-    lo, hi = jax.lax.fori_loop(0, iters, bisect, (lo, hi))
-    t = 0.5 * (lo + hi)
-    x = sign * a2 * q / (t + a2)
-    dist = jp.linalg.norm(p - x)
-    return x, jp.where(inside, -dist, dist)
-
-
 def _capsule_ellipsoid_fixed(cap, ell):
     """Replacement for mujoco-mjx's SDF capsule-ellipsoid collider (10 gradient steps on an approximate
     ellipsoid SDF from the midpoint of the centres, off by up to tens of centimetres for an upright agent
-    capsule beside a plant). The ellipsoid's signed distance is convex, hence so is its restriction to the
-    capsule's axis segment: a golden-section search over the segment with exact point-ellipsoid distances
-    (`_ellipsoid_closest`) gives the nearest axis point. Returns (dist, pos, normal) like MJX's colliders:
+    capsule beside a plant). The nearest point pair of the capsule's axis segment and the ellipsoid in straight-
+    line code (`primitive_distance.segment_ellipsoid`: exact start for segments along a principal axis, a few
+    unrolled bisection / secant steps for any other). Returns (dist, pos, normal) like MJX's colliders:
     dist = signed distance - radius, pos the midpoint of the two surface points, normal from the capsule
     towards the ellipsoid (world frame)."""
-    import jax
     from jax import numpy as jp
+    from .primitive_distance import segment_ellipsoid
     rel = ell.mat.T
     a = rel @ (cap.pos - cap.mat[:, 2] * cap.size[1] - ell.pos)
     b = rel @ (cap.pos + cap.mat[:, 2] * cap.size[1] - ell.pos)
-    f = lambda t: _ellipsoid_closest(a + t * (b - a), ell.size)[1]
-    g = 0.5 * (math.sqrt(5.0) - 1.0)
-
-    def golden(_, st):
-        lo, hi = st
-        t1, t2 = hi - g * (hi - lo), lo + g * (hi - lo)
-        left = f(t1) < f(t2)
-        return jp.where(left, lo, t1), jp.where(left, t2, hi)
-
-    lo, hi = jax.lax.fori_loop(0, 28, golden, (jp.float32(0.0), jp.float32(1.0)))
-    s = a + 0.5 * (lo + hi) * (b - a)
-    x, sd = _ellipsoid_closest(s, ell.size)
+    s, x, sd = segment_ellipsoid(a, b, ell.size)
     outward = x / (ell.size * ell.size)
     outward = outward / jp.maximum(jp.linalg.norm(outward), 1e-12)
     n = -outward                                      # from the capsule's axis point towards the ellipsoid

@@ -178,6 +178,47 @@ def test_capsule_box_contacts_vs_segment_distance():
     np.testing.assert_allclose(got[shallow], ref[shallow], atol=2e-4)
 
 
+def test_capsule_ellipsoid_contacts_vs_segment_distance():
+    """The patched capsule-ellipsoid collider (straight-line code) against float64 distances from densely sampled
+    capsule axes to the ellipsoid: upright capsules beside yawed ellipsoids (the agent beside a plant, exact
+    start) and tilted capsules beside tilted ellipsoids (the bisection / secant refinement). Also: the normal is
+    a unit vector pointing from the capsule to the ellipsoid, and pos lies between the two surfaces."""
+    from mujoco.mjx._src import collision_driver
+    from mujoco.mjx._src.collision_types import GeomInfo
+    from mujoco.mjx._src.types import GeomType
+    assert getattr(collision_driver._COLLISION_FUNC[(GeomType.CAPSULE, GeomType.ELLIPSOID)], "_p3nav_fixed", False)
+    rng = np.random.default_rng(2)
+    n, r, half = 400, 0.1, 0.6
+    axes = rng.uniform(0.05, 0.6, (n, 3))
+    tilt = np.arange(n) >= n // 2
+    def rand_quat(tilted):
+        q = rng.normal(size=4) if tilted else np.array([1.0, 0, 0, rng.normal()])
+        return q / np.linalg.norm(q)
+    eq = np.stack([rand_quat(t) for t in tilt])
+    cq = np.stack([rand_quat(t) if t else np.array([1.0, 0, 0, 0]) for t in tilt])
+    emat, cmat = np.stack([quat_mat(q) for q in eq]), np.stack([quat_mat(q) for q in cq])
+    ang = rng.uniform(-np.pi, np.pi, n)
+    rad = axes[:, :2].max(1) * rng.uniform(0.6, 1.6, n) + r * rng.uniform(0.0, 1.2, n)
+    cpos = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-0.8, 0.8, n)], 1)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    ell = GeomInfo(f32(np.zeros((n, 3))), f32(emat), f32(axes))
+    cap = GeomInfo(f32(cpos), f32(cmat), f32(np.tile([r, half, 0.0], (n, 1))))
+    dist, pos, normal = (np.asarray(x, np.float64) for x in jax.jit(jax.vmap(mjcf._capsule_ellipsoid_fixed))(cap, ell))
+    zs = np.linspace(-half, half, 1001)
+    ref = np.array([point_distance(GEOM_ELLIPSOID, np.zeros(3), eq[i], axes[i],
+                                   cpos[i] + zs[:, None] * cmat[i][:, 2]).min() - r for i in range(n)])
+    outside = ref > -r + 1e-3          # axis outside the ellipsoid: the reference distance is defined
+    near = outside & (ref < 0.05)
+    assert near[:n // 2].sum() > 30 and near[n // 2:].sum() > 30 and (ref < 0).sum() > 60
+    np.testing.assert_allclose(dist[outside], ref[outside], atol=2e-4)
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0, atol=1e-5)
+    # the normal points from the capsule's centre side to the ellipsoid: towards the ellipsoid's centre
+    assert np.all(np.einsum("ni,ni->n", normal[near], -cpos[near]) > 0)
+    lp = np.einsum("nji,nj->ni", emat, pos)                   # pos in the ellipsoid frame
+    level = np.sum((lp / axes) ** 2, 1)
+    assert np.all(level[near & (ref > 0.01)] > 1.0)             # outside the ellipsoid when they do not touch
+
+
 def test_scene_to_mjmodel_and_arrays(houses):
     scene = houses[0][0]
     agent = AgentConfig(radius=0.18)
