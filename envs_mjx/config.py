@@ -56,6 +56,10 @@ class AgentConfig:
     max_contact_geoms: int = 8          # MJX broad phase: nearest slots per geom type that get collision checks
     contact_impedance: float = 0.99     # MuJoCo solimp d of contacts (closer to 1 = harder walls)
     solver_iterations: int = 8          # MJX constraint solver (Newton) iterations per substep
+    # kinematic physics (EnvConfig.physics = "kinematic", envs_mjx.kinematic): moves per FORWARD step and
+    # push-out passes after each
+    kinematic_substeps: int = 4
+    kinematic_passes: int = 3
 
 
 @dataclass(frozen=True)

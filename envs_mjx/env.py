@@ -9,7 +9,8 @@ TURN_RIGHT 3 (turn_angle_deg; 15, RxR 30). An action is `physics_substeps` calls
 `physics_substeps - settle_substeps` command the constant velocity that covers the step exactly in free
 space (dead-beat velocity actuators), the rest command zero velocity so that contacts push the capsule
 back out of anything it ran into. Walls stop the agent and, contacts being frictionless (condim 1), it
-slides along them, as habitat's navmesh does.
+slides along them, as habitat's navmesh does. `EnvConfig.physics = "kinematic"` replaces mjx.step by geometric
+push-out (`envs_mjx.kinematic`): the same sliding agent without dynamics, far cheaper per action.
 
 Broad phase: before each action `collision_keys` rewrites `geom_rbound` (which MJX uses for nothing but
 its `max_geom_pairs` cull) so that MJX keeps, per geom type, the `max_contact_geoms` slots nearest to the
@@ -27,7 +28,7 @@ from mujoco import mjx
 
 from p3nav_jax.observation import Observation
 
-from . import mjcf
+from . import kinematic, mjcf
 from .config import EnvConfig
 from .render import render_panorama
 from .scene_types import Scene, slot_types
@@ -122,11 +123,17 @@ class NavEnv:
         if not (0 <= a.settle_substeps < a.physics_substeps):
             raise ValueError(f"AgentConfig: need 0 <= settle_substeps < physics_substeps, got "
                              f"{a.settle_substeps}, {a.physics_substeps}")
+        if cfg.physics not in ("mjx", "kinematic"):
+            raise ValueError(f"EnvConfig.physics: expected 'mjx' or 'kinematic', got {cfg.physics!r}")
+        if a.kinematic_substeps < 1 or a.kinematic_passes < 1:
+            raise ValueError(f"AgentConfig.kinematic_substeps, kinematic_passes: expected ints >= 1, got "
+                             f"{a.kinematic_substeps}, {a.kinematic_passes}")
         self.mj_model = mjcf.template_model(cfg.scene, a)
         self.mx = mjx.put_model(self.mj_model)
         ids = mjcf.agent_ids(self.mj_model)
         self.agent_body, self.agent_geom = ids["body"], ids["geom"]
-        self.num_slots = len(slot_types(cfg.scene))
+        self.slot_types = slot_types(cfg.scene)
+        self.num_slots = len(self.slot_types)
         self.agent_rbound = float(self.mj_model.geom_rbound[self.agent_geom])
         self.agent_z = (a.clearance_height, a.height)
 
@@ -211,6 +218,20 @@ class NavEnv:
         qpos = d.qpos.at[2].set(wrap_angle(d.qpos[2]))
         return mjx.kinematics(m, d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel)))
 
+    def _kinematic(self, episode: EpisodeArrays, d: mjx.Data, fwd: jax.Array, turn: jax.Array) -> mjx.Data:
+        """One low-level action without dynamics (`envs_mjx.kinematic.slide`): fwd () forward steps, turn ()
+        turns (+1 left, -1 right)."""
+        a = self.cfg.agent
+        g = self.num_slots
+        yaw = d.qpos[2]
+        delta = fwd * a.forward_step * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+        z0, z1 = self.agent_z
+        xy = kinematic.slide(self.slot_types, d.qpos[:2], delta, (z0 + a.radius, z1 - a.radius), a.radius,
+                             d.geom_xpos[:g], d.geom_xmat[:g], episode.model["geom_size"][:g],
+                             a.kinematic_substeps, a.kinematic_passes)
+        qpos = jnp.stack([xy[0], xy[1], wrap_angle(yaw + turn * math.radians(a.turn_angle_deg))])
+        return mjx.kinematics(self.model(episode), d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel)))
+
     def step(self, state: State, action: jax.Array) -> State:
         """Execute one low-level action (int: STOP, FORWARD, TURN_LEFT, TURN_RIGHT); no-op when done."""
         a = self.cfg.agent
@@ -224,7 +245,11 @@ class NavEnv:
                               fwd * a.forward_step / t_move * jnp.sin(yaw),
                               turn * math.radians(a.turn_angle_deg) / t_move])
         moves = (~state.done) & (action != STOP)
-        d = jax.lax.cond(moves, lambda d: self._physics(state.episode, d, velocity), lambda d: d, state.data)
+        if self.cfg.physics == "kinematic":
+            act = lambda d: self._kinematic(state.episode, d, fwd, turn)
+        else:
+            act = lambda d: self._physics(state.episode, d, velocity)
+        d = jax.lax.cond(moves, act, lambda d: d, state.data)
         pose = jnp.stack([d.qpos[0], d.qpos[1], wrap_angle(d.qpos[2])])
         moved = jnp.linalg.norm(pose[:2] - state.pose[:2])
         collided = moves & (action == FORWARD) & (moved < 0.99 * a.forward_step)

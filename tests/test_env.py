@@ -285,6 +285,41 @@ def test_random_walk_never_penetrates(houses, random_walk):
     assert np.abs(move[turn != 0]).max() < 0.02
 
 
+def kinematic_one_steps(env_k, episodes, poses, actions):
+    """End poses (B, N, 3) of single actions (B, N) from start poses (B, N, 3) in the kinematic env, one compiled
+    program (vmapped over episodes, then over the actions of each)."""
+    def one(ep, pose, action):
+        s = env_k.reset(jax.random.PRNGKey(0), ep._replace(start_pose=pose))
+        return env_k.step(s, action).pose
+    fn = cheap_jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, 0, 0)))
+    return np.asarray(fn(episodes, jnp.asarray(poses, jnp.float32), jnp.asarray(actions)), np.float64)
+
+
+def test_kinematic_agent_matches_mjx(houses, episodes, random_walk):
+    """env.physics=kinematic from the MJX random walk's start poses with the same actions: the end positions
+    are within 5 cm of the MJX agent's on >= 95 % of the actions (and on most of those where MJX collided),
+    turns are exact, and no end pose overlaps an obstacle by 2 cm or more (float64 capsule distances).
+    `python -m experiments.bench env --kinematic-check 10000` runs the same comparison over 10k actions."""
+    scenes, _ = houses
+    actions, start, poses, collided, _ = random_walk
+    n = 150                                              # per house: 450 actions
+    prev = np.concatenate([start[:, None], poses[:, :-1]], 1)[:, :n]
+    env_k = NavEnv(dataclasses.replace(CFG, physics="kinematic"))
+    got = kinematic_one_steps(env_k, episodes, prev, actions[:, :n])
+    err = np.linalg.norm(got[..., :2] - poses[:, :n, :2], axis=-1)
+    hit = collided[:, :n]
+    assert hit.sum() >= 10                                 # the sample has collisions to compare
+    assert np.mean(err < 0.05) >= 0.95, np.sort(err.ravel())[-20:]
+    assert np.mean(err[hit] < 0.05) >= 0.7, err[hit]
+    dyaw = np.remainder(got[..., 2] - poses[:, :n, 2] + np.pi, 2 * np.pi) - np.pi
+    np.testing.assert_allclose(dyaw, 0.0, atol=1e-4)
+    for b in range(B):
+        pen = capsule_penetration(scenes[b], got[b, :, :2], CFG.agent)
+        assert pen.max() < 0.02, (b, pen.max())
+    with pytest.raises(ValueError, match="EnvConfig.physics"):
+        NavEnv(dataclasses.replace(CFG, physics="bullet"))
+
+
 def test_vmapped_scenes_match_single(env, episodes, fns, random_walk):
     actions, _, poses, collided, final = random_walk
     n = 25
