@@ -1,13 +1,17 @@
 """Benchmarks: `python -m experiments.bench SUBCOMMAND [options]` (no subcommand: every registered one with
 its defaults).
 
-env   physics env-steps/s and panoramic renders/s (and rays/s) of the batched MJX environment at several
-      batch sizes; the fast caster (`envs_mjx.render.cast_rays`) against vmapped `mjx.ray` over the same
-      rays; the batched (vmapped) programs against a per-environment Python loop of the single-environment
-      program. Compile time (first call minus a timed call) is reported apart from run time (mean of timed
-      repeats, each ended by block_until_ready).
+env   per batch size: MJX physics (env-steps/s, ms per mjx.step), kinematic physics (env.physics=kinematic,
+      env-steps/s and the ratio to MJX) and panoramic rendering: env.observe, and the tiled caster
+      (`envs_mjx.ray_tiles`, the env's) beside the brute-force one (every ray against every slot) in the same
+      run (a ratio; fallback tiles per panorama), and vmapped `mjx.ray` where small enough. Compile time (first
+      call minus a timed call) apart from run time (mean of timed repeats, each ended by block_until_ready);
+      the JSON is rewritten after every batch row. --check-rays N compares the tiled caster with mjx.ray over
+      N rays from random free poses; --kinematic-check N compares the kinematic agent's end positions with the
+      MJX agent's over N random actions.
 
-    python -m experiments.bench env [--batch 1,8,64] [--views 12 --hw 64] [--out bench_env.json]
+    python -m experiments.bench env [--batch 1,8,64] [--parts mjx,kinematic,render] [--views 12 --hw 64]
+        [--check-rays 1000000] [--kinematic-check 10000] [--out bench_env.json]
 
 optim one AdamW update over a config's whole parameter tree, per leaf (the project's `adamw_update`) against
       the same arithmetic over one raveled vector: StableHLO lines, lower and XLA compile time, call time.
@@ -94,9 +98,14 @@ def _write_out(out: dict, path: str | None, announce: bool = True):
 
 
 # ----------------------------------------------------------------------------------------- env
+ENV_PARTS = ("mjx", "kinematic", "render")
+
+
 def _env_arguments(p: argparse.ArgumentParser):
     add_config_arguments(p, what="config preset whose env section (houses, agent) is used")
     p.add_argument("--batch", default="1,8,64", help="comma-separated batch sizes")
+    p.add_argument("--parts", default=",".join(ENV_PARTS),
+                   help=f"comma-separated, from {', '.join(ENV_PARTS)}: MJX physics, kinematic physics, rendering")
     p.add_argument("--views", type=int, default=12)
     p.add_argument("--hw", type=int, default=64, help="height = width of every view")
     p.add_argument("--actions", type=int, default=10, help="low-level actions per timed physics call (lax.scan)")
@@ -105,10 +114,16 @@ def _env_arguments(p: argparse.ArgumentParser):
     p.add_argument("--ref-max-rays", type=int, default=2_000_000,
                    help="skip vmapped mjx.ray where batch * rays exceeds this (its memory grows with rays * geoms)")
     p.add_argument("--loop-max-batch", type=int, default=8, help="largest batch also timed as a Python loop")
+    p.add_argument("--check-rays", type=int, default=0,
+                   help="after the timings: this many panorama rays (random free poses) through the tiled caster "
+                        "against vmapped mjx.ray at full float32 precision (ids equal, depth difference)")
+    p.add_argument("--kinematic-check", type=int, default=0,
+                   help="after the timings: this many random actions through the MJX agent (a random walk) and "
+                        "the kinematic agent from the same start poses (end positions within 5 cm, overlaps)")
     p.add_argument("--out", default="bench_env.json")
 
 
-def _env_setup(args):
+def _env_setup(args, physics: str = "mjx"):
     """-> (env config, NavEnv, one EpisodeArrays per house starting at its first viewpoint, the houses'
     navigation graphs, stack_episodes)."""
     from envs_mjx import navgraph as ng
@@ -117,8 +132,8 @@ def _env_setup(args):
     from experiments.configs import get_config
 
     cfg = get_config(args.config, args.set).env
-    cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, num_views=args.views, height=args.hw,
-                                                              width=args.hw))
+    cfg = dataclasses.replace(cfg, physics=physics, render=dataclasses.replace(
+        cfg.render, num_views=args.views, height=args.hw, width=args.hw))
     env = NavEnv(cfg)
     eps, graphs = [], []
     for seed in range(args.houses):
@@ -130,83 +145,215 @@ def _env_setup(args):
     return cfg, env, eps, graphs, stack_episodes
 
 
-def _run_env(args) -> dict:
-    from envs_mjx import render
-    from envs_mjx.env import FORWARD, TURN_LEFT
+def _env_parts(text: str) -> list[str]:
+    parts = [p for p in text.split(",") if p]
+    unknown = [p for p in parts if p not in ENV_PARTS]
+    if not parts or unknown:
+        raise ValueError(f"--parts: expected a comma-separated list from {list(ENV_PARTS)}, got {text!r}")
+    return parts
 
-    cfg, env, eps, _, stack_episodes = _env_setup(args)
-    batches = [int(b) for b in str(args.batch).split(",") if b]
-    n_act = args.actions
-    rays_per_env = args.views * args.hw * args.hw
+
+def _panorama_casters(env, cfg):
+    """{name: jitted vmapped (state) -> (dist, ids, fallback tiles)} for the tiled caster (the env's) and the
+    brute-force one (every ray against every slot), both through `render.cast_panorama`; and world_rays."""
+    from envs_mjx import render
     local = jnp.asarray(render.panorama_rays(cfg.render))
     cam_h = cfg.agent.camera_height
 
+    def world_rays(state):
+        c, s = jnp.cos(state.pose[2]), jnp.sin(state.pose[2])
+        d = jnp.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], -1)
+        return jnp.stack([state.pose[0], state.pose[1], jnp.float32(cam_h)]), d
+
+    def caster(rcfg):
+        def cast(state):
+            o, d = world_rays(state)
+            return render.cast_panorama(env.model(state.episode), state.data, o, d, rcfg, env.agent_body,
+                                        with_fallback=True)
+        return jax.jit(jax.vmap(cast))
+
+    def ref(state):
+        o, d = world_rays(state)
+        return render.cast_rays_reference(env.model(state.episode), state.data, jnp.broadcast_to(o, d.shape), d,
+                                          bodyexclude=env.agent_body)
+
+    rc = cfg.render
+    return dict(tiled=caster(dataclasses.replace(rc, caster="tiled")),
+                dense=caster(dataclasses.replace(rc, caster="dense")), mjx_ray=jax.jit(jax.vmap(ref)))
+
+
+def _rollout_fn(env):
     def rollout(state, actions):
         return jax.lax.scan(lambda s, a: (env.step(s, a), None), state, actions)[0]
+    return rollout
 
-    def world_rays(state):
-        yaw = state.pose[2]
-        c, s = jnp.cos(yaw), jnp.sin(yaw)
-        d = jnp.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], -1)
-        o = jnp.broadcast_to(jnp.stack([state.pose[0], state.pose[1], jnp.float32(cam_h)]), d.shape)
-        return o, d
 
-    def fast_cast(state):
-        o, d = world_rays(state)
-        return render.cast_rays(env.model(state.episode), state.data, o, d, bodyexclude=env.agent_body)
+def _run_env(args) -> dict:
+    """MJX physics, kinematic physics and panoramic rendering per batch size; every row is printed and the JSON
+    rewritten as soon as it is measured (a run cut short keeps its rows)."""
+    from envs_mjx.env import FORWARD, TURN_LEFT, NavEnv
 
-    def ref_cast(state):
-        o, d = world_rays(state)
-        return render.cast_rays_reference(env.model(state.episode), state.data, o, d, bodyexclude=env.agent_body)
-
-    fns = dict(reset=jax.jit(jax.vmap(env.reset)), rollout=jax.jit(jax.vmap(rollout)),
-               observe=jax.jit(jax.vmap(env.observe)), fast=jax.jit(jax.vmap(fast_cast)),
-               ref=jax.jit(jax.vmap(ref_cast)))
-    single = dict(reset=jax.jit(env.reset), rollout=jax.jit(rollout), observe=jax.jit(env.observe))
+    parts = _env_parts(args.parts)
+    batches = [int(b) for b in str(args.batch).split(",") if b]
+    cfg, env, eps, _, stack_episodes = _env_setup(args)
+    env_k = NavEnv(dataclasses.replace(cfg, physics="kinematic"))
+    n_act = args.actions
+    rays_per_env = args.views * args.hw * args.hw
+    casters = _panorama_casters(env, cfg)
+    fns = dict(reset=jax.jit(jax.vmap(env.reset)), mjx=jax.jit(jax.vmap(_rollout_fn(env))),
+               kinematic=jax.jit(jax.vmap(_rollout_fn(env_k))), observe=jax.jit(jax.vmap(env.observe)))
+    single = dict(mjx=jax.jit(_rollout_fn(env)), observe=jax.jit(env.observe))
     actions1 = jnp.asarray(np.where(np.arange(n_act) % 3 == 2, TURN_LEFT, FORWARD), jnp.int32)
-
-    results = []
-    for b in batches:
-        ep = stack_episodes([eps[i % len(eps)] for i in range(b)])
-        keys = jax.random.split(jax.random.PRNGKey(0), b)
-        state = jax.block_until_ready(fns["reset"](keys, ep))
-        acts = jnp.tile(actions1[None], (b, 1))
-        row = dict(batch=b, rays_per_env=rays_per_env)
-        first, run, _ = _timed(fns["rollout"], state, acts, repeats=args.repeats)
-        row["physics"] = dict(compile_s=first - run, call_s=run, env_steps_per_s=b * n_act / run)
-        first, run, _ = _timed(fns["observe"], state, repeats=args.repeats)
-        row["render"] = dict(compile_s=first - run, call_s=run, renders_per_s=b / run,
-                             rays_per_s=b * rays_per_env / run)
-        first, run, (dist_f, id_f) = _timed(fns["fast"], state, repeats=args.repeats)
-        row["caster"] = dict(fast_compile_s=first - run, fast_call_s=run, fast_rays_per_s=b * rays_per_env / run)
-        if b * rays_per_env <= args.ref_max_rays:
-            first, run, (dist_r, id_r) = _timed(fns["ref"], state, repeats=max(1, args.repeats // 2))
-            row["caster"].update(mjx_ray_compile_s=first - run, mjx_ray_call_s=run,
-                                 mjx_ray_rays_per_s=b * rays_per_env / run,
-                                 speedup_vs_mjx_ray=run / row["caster"]["fast_call_s"],
-                                 ids_equal=float(np.mean(np.asarray(id_f) == np.asarray(id_r))),
-                                 max_abs_dist_diff=float(np.max(np.abs(np.asarray(dist_f) - np.asarray(dist_r)))))
-        if b <= args.loop_max_batch:
-            # the same work as a Python loop over environments of the single-environment programs
-            per = [jax.tree_util.tree_map(lambda x, i=i: x[i], state) for i in range(b)]
-            loop_step = lambda: [single["rollout"](s, actions1) for s in per]
-            loop_obs = lambda: [single["observe"](s) for s in per]
-            first, run, _ = _timed(loop_step, repeats=args.repeats)
-            row["physics"].update(loop_env_steps_per_s=b * n_act / run,
-                                  batched_vs_loop=row["physics"]["env_steps_per_s"] / (b * n_act / run))
-            first, run, _ = _timed(loop_obs, repeats=args.repeats)
-            row["render"].update(loop_renders_per_s=b / run, batched_vs_loop=row["render"]["renders_per_s"] / (b / run))
-        results.append(row)
-        _print_row(row)
     out = dict(benchmark="env", device=_device(), config=args.config, overrides=args.set, views=args.views, hw=args.hw,
                actions_per_call=n_act, substeps_per_action=cfg.agent.physics_substeps,
-               geoms=int(env.mj_model.ngeom), results=results)
+               solver_iterations=cfg.agent.solver_iterations, kinematic_substeps=cfg.agent.kinematic_substeps,
+               kinematic_passes=cfg.agent.kinematic_passes, tile_candidates=list(cfg.render.tile_candidates),
+               tile_size=cfg.render.tile_size, geoms=int(env.mj_model.ngeom), results=[])
+    for b in batches:
+        ep = stack_episodes([eps[i % len(eps)] for i in range(b)])
+        state = jax.block_until_ready(fns["reset"](jax.random.split(jax.random.PRNGKey(0), b), ep))
+        acts = jnp.tile(actions1[None], (b, 1))
+        row = dict(batch=b, rays_per_env=rays_per_env)
+        for name in ("mjx", "kinematic"):
+            if name in parts:
+                first, run, _ = _timed(fns[name], state, acts, repeats=args.repeats)
+                row[name] = dict(compile_s=first - run, call_s=run, env_steps_per_s=b * n_act / run)
+        if "mjx" in row:
+            row["mjx"]["ms_per_mjx_step"] = 1e3 * row["mjx"]["call_s"] / (n_act * cfg.agent.physics_substeps)
+            if "kinematic" in row:
+                row["kinematic"]["speedup_vs_mjx"] = row["kinematic"]["env_steps_per_s"] / row["mjx"]["env_steps_per_s"]
+        if "render" in parts:
+            _render_row(row, fns, casters, state, b, rays_per_env, args)
+        if b <= args.loop_max_batch and "mjx" in parts:
+            # the same work as a Python loop over environments of the single-environment programs
+            per = [jax.tree_util.tree_map(lambda x, i=i: x[i], state) for i in range(b)]
+            _, run, _ = _timed(lambda: [single["mjx"](s, actions1) for s in per], repeats=args.repeats)
+            row["mjx"].update(loop_env_steps_per_s=b * n_act / run,
+                              batched_vs_loop=row["mjx"]["env_steps_per_s"] / (b * n_act / run))
+        out["results"].append(row)
+        _print_row(row)
+        _write_out(out, args.out, announce=False)
+    if args.check_rays:
+        out["check_rays"] = _check_rays(args, env, eps, stack_episodes, fns, casters)
+        _write_out(out, args.out, announce=False)
+    if args.kinematic_check:
+        out["kinematic_check"] = _kinematic_check(args, env, env_k, eps, stack_episodes, fns)
+        _write_out(out, args.out, announce=False)
     _write_out(out, args.out)
     return out
 
 
-_HEADER = (f"{'batch':>5} | {'steps/s':>9} {'loop':>9} {'x':>5} {'compile':>7} | {'renders/s':>9} {'rays/s':>10} "
-           f"{'loop':>9} {'x':>5} {'compile':>7} | {'fast rays/s':>11} {'mjx.ray/s':>10} {'speedup':>7}")
+def _render_row(row, fns, casters, state, b, rays_per_env, args):
+    """row['render']: env.observe (the tiled caster and shading) and the two casters side by side, plus
+    vmapped mjx.ray where batch * rays <= --ref-max-rays."""
+    first, run, _ = _timed(fns["observe"], state, repeats=args.repeats)
+    r = row["render"] = dict(observe_compile_s=first - run, observe_call_s=run, panoramas_per_s=b / run)
+    got = {}
+    for name in ("tiled", "dense"):
+        first, run, got[name] = _timed(casters[name], state, repeats=args.repeats)
+        r[name] = dict(compile_s=first - run, call_s=run, panoramas_per_s=b / run, rays_per_s=b * rays_per_env / run)
+    r["tiled"]["fallback_tiles_per_panorama"] = float(np.mean(np.asarray(got["tiled"][2])))
+    r["tiled_speedup_vs_dense"] = r["dense"]["call_s"] / r["tiled"]["call_s"]
+    r["tiled_ids_equal_dense"] = float(np.mean(np.asarray(got["tiled"][1]) == np.asarray(got["dense"][1])))
+    if b * rays_per_env <= args.ref_max_rays:
+        first, run, (dist_r, id_r) = _timed(casters["mjx_ray"], state, repeats=max(1, args.repeats // 2))
+        r["mjx_ray"] = dict(compile_s=first - run, call_s=run, rays_per_s=b * rays_per_env / run,
+                            ids_equal_tiled=float(np.mean(np.asarray(got["tiled"][1]) == np.asarray(id_r))),
+                            max_abs_dist_diff=float(np.max(np.abs(np.asarray(got["tiled"][0]) - np.asarray(dist_r)))))
+        r["tiled_speedup_vs_mjx_ray"] = run / r["tiled"]["call_s"]
+
+
+def _random_free_states(env, eps, stack_episodes, fns, n: int, seed: int):
+    """n reset states at random navigation-graph-cell positions (viewpoints jittered by up to 0.3 m, kept where
+    the geodesic field is finite) and random yaw, houses cycled."""
+    rng = np.random.default_rng(seed)
+    picked = []
+    for i in range(n):
+        e = eps[i % len(eps)]
+        field, origin, res = np.asarray(e.field), np.asarray(e.field_origin), float(e.field_resolution)
+        free = np.argwhere(np.isfinite(field))
+        iy, ix = free[rng.integers(len(free))]
+        xy = origin + res * np.array([ix, iy], np.float64)
+        picked.append(e._replace(start_pose=np.array([*xy, rng.uniform(-np.pi, np.pi)], np.float32)))
+    return fns["reset"](jax.random.split(jax.random.PRNGKey(seed), n), stack_episodes(picked))
+
+
+def _check_rays(args, env, eps, stack_episodes, fns, casters) -> dict:
+    """--check-rays: panoramas from random free poses through the tiled caster against vmapped mjx.ray (chunks
+    of at most --ref-max-rays rays)."""
+    rays = args.views * args.hw * args.hw
+    chunk = max(1, min(args.ref_max_rays, 2_000_000) // rays)
+    total = max(1, -(-args.check_rays // rays))
+    equal = checked = fallback = 0
+    worst = 0.0
+    for start in range(0, total, chunk):
+        st = _random_free_states(env, eps, stack_episodes, fns, min(chunk, total - start), seed=start + 1)
+        dist, ids, fb = casters["tiled"](st)
+        dist_r, id_r = casters["mjx_ray"](st)
+        equal += int(np.sum(np.asarray(ids) == np.asarray(id_r)))
+        checked += int(np.asarray(ids).size)
+        fallback += int(np.sum(np.asarray(fb)))
+        worst = max(worst, float(np.max(np.abs(np.asarray(dist) - np.asarray(dist_r)))))
+    res = dict(rays=checked, panoramas=total, ids_equal=equal / checked, ids_differing=checked - equal,
+               max_abs_dist_diff=worst, fallback_tiles_per_panorama=fallback / total)
+    print(f"tiled caster vs mjx.ray over {checked} rays: ids equal {res['ids_equal']:.6f} "
+          f"({res['ids_differing']} differ), max |depth diff| {worst:.2e}, fallback tiles/panorama "
+          f"{res['fallback_tiles_per_panorama']:.2f}", flush=True)
+    return res
+
+
+def _kinematic_check(args, env, env_k, eps, stack_episodes, fns, steps: int = 50) -> dict:
+    """--kinematic-check N: a random walk of N actions (N / steps episodes of `steps` actions, FORWARD half the
+    time) through the MJX agent; the kinematic agent takes each action from the same start pose. Reports the
+    fraction of end positions within 5 cm (all actions, and those where MJX collided) and the largest overlap of
+    either agent's end poses with the house (radius minus the capsule axis' distance to the nearest primitive,
+    `kinematic.deepest_overlap`, exact for the houses' upright primitives)."""
+    from envs_mjx import kinematic
+    from envs_mjx.env import FORWARD, TURN_LEFT, TURN_RIGHT
+    b = max(1, -(-args.kinematic_check // steps))
+    rng = np.random.default_rng(0)
+    actions = rng.choice([FORWARD, TURN_LEFT, TURN_RIGHT], p=[0.5, 0.25, 0.25], size=(b, steps)).astype(np.int32)
+    st = _random_free_states(env, eps, stack_episodes, fns, b, seed=123)
+
+    def walk(s, acts):
+        def body(s, a):
+            s = env.step(s, a)
+            return s, (s.pose, s.collided)
+        return jax.lax.scan(body, s, acts)[1]
+
+    def one(s, pose, action):
+        s = env_k.reset(jax.random.PRNGKey(0), s.episode._replace(start_pose=pose))
+        return env_k.step(s, action).pose
+
+    a = env.cfg.agent
+    z = (env.agent_z[0] + a.radius, env.agent_z[1] - a.radius)
+
+    def overlap(s, pose):
+        g = env.num_slots
+        return kinematic.deepest_overlap(env.slot_types, pose[:2], z, a.radius, s.data.geom_xpos[:g],
+                                         s.data.geom_xmat[:g], s.episode.model["geom_size"][:g])[0]
+
+    t0 = time.perf_counter()
+    poses, collided = jax.jit(jax.vmap(walk))(st, jnp.asarray(actions))
+    prev = jnp.concatenate([st.pose[:, None], poses[:, :-1]], 1)
+    got = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0))))(st, prev, jnp.asarray(actions))
+    ov = jax.jit(jax.vmap(jax.vmap(overlap, in_axes=(None, 0))))
+    ov_mjx, ov_kin = np.asarray(ov(st, poses)), np.asarray(ov(st, got))
+    err = np.linalg.norm(np.asarray(got)[..., :2] - np.asarray(poses)[..., :2], axis=-1)
+    hit = np.asarray(collided)
+    res = dict(actions=int(err.size), within_5cm=float(np.mean(err < 0.05)),
+               collided_actions=int(hit.sum()), collided_within_5cm=float(np.mean(err[hit] < 0.05)) if hit.any() else None,
+               max_position_diff=float(err.max()), max_overlap_kinematic=float(ov_kin.max()),
+               max_overlap_mjx=float(ov_mjx.max()), seconds=time.perf_counter() - t0)
+    print(f"kinematic vs MJX over {res['actions']} actions: within 5 cm {res['within_5cm']:.4f} "
+          f"(collided: {res['collided_actions']}, within 5 cm {res['collided_within_5cm']}), max overlap "
+          f"kinematic {res['max_overlap_kinematic']:.4f} m, MJX {res['max_overlap_mjx']:.4f} m", flush=True)
+    return res
+
+
+_HEADER = (f"{'batch':>5} | {'mjx st/s':>9} {'ms/step':>7} {'loop x':>6} {'compile':>7} | {'kin st/s':>9} "
+           f"{'x mjx':>6} {'compile':>7} | {'pano/s':>8} {'tiled/s':>8} {'dense/s':>8} {'x':>5} {'fb':>5} "
+           f"{'compile':>7} | {'mjx.ray x':>9}")
 
 
 def _print_row(row, _printed=[False]):
@@ -214,13 +361,15 @@ def _print_row(row, _printed=[False]):
         print(_HEADER)
         print("-" * len(_HEADER))
         _printed[0] = True
-    p, r, c = row["physics"], row["render"], row["caster"]
+    p, k, r = row.get("mjx", {}), row.get("kinematic", {}), row.get("render", {})
+    t, dn = r.get("tiled", {}), r.get("dense", {})
     f = lambda x, w, fmt=".3g": f"{x:>{w}{fmt}}" if x is not None else f"{'-':>{w}}"
-    print(f"{row['batch']:>5} | {f(p['env_steps_per_s'], 9)} {f(p.get('loop_env_steps_per_s'), 9)} "
-          f"{f(p.get('batched_vs_loop'), 5, '.2f')} {f(p['compile_s'], 7, '.1f')} | {f(r['renders_per_s'], 9)} "
-          f"{f(r['rays_per_s'], 10)} {f(r.get('loop_renders_per_s'), 9)} {f(r.get('batched_vs_loop'), 5, '.2f')} "
-          f"{f(r['compile_s'], 7, '.1f')} | {f(c['fast_rays_per_s'], 11)} {f(c.get('mjx_ray_rays_per_s'), 10)} "
-          f"{f(c.get('speedup_vs_mjx_ray'), 7, '.1f')}", flush=True)
+    print(f"{row['batch']:>5} | {f(p.get('env_steps_per_s'), 9)} {f(p.get('ms_per_mjx_step'), 7, '.2f')} "
+          f"{f(p.get('batched_vs_loop'), 6, '.2f')} {f(p.get('compile_s'), 7, '.1f')} | "
+          f"{f(k.get('env_steps_per_s'), 9)} {f(k.get('speedup_vs_mjx'), 6, '.1f')} {f(k.get('compile_s'), 7, '.1f')} | "
+          f"{f(r.get('panoramas_per_s'), 8)} {f(t.get('panoramas_per_s'), 8)} {f(dn.get('panoramas_per_s'), 8)} "
+          f"{f(r.get('tiled_speedup_vs_dense'), 5, '.1f')} {f(t.get('fallback_tiles_per_panorama'), 5, '.1f')} "
+          f"{f(t.get('compile_s'), 7, '.1f')} | {f(r.get('tiled_speedup_vs_mjx_ray'), 9, '.1f')}", flush=True)
 
 
 register("env", _env_arguments, _run_env)

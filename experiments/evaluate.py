@@ -496,12 +496,14 @@ def main(argv=None) -> dict:
             for fam, by_split in fams.items():
                 results.setdefault(row, {}).setdefault(fam, {}).update(by_split)
         records.update({(row, fam, split): r for (row, fam), r in recs.items()})
-    md = format_tables(results)
+    # which agent physics moved the episodes (envs_mjx.env: mjx or kinematic), beside the numbers it produced
+    md = f"Agent physics: env.physics={cfg.env.physics}\n\n" + format_tables(results)
     print(md)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "tables.md").write_text(md + "\n")
     ds.atomic_write_json(out_dir / "results.json", results_to_json(results, meta={
-        "config": cfg.name, "splits": splits, "checkpoint": args.checkpoint, "seconds": time.time() - t0,
+        "config": cfg.name, "splits": splits, "checkpoint": args.checkpoint, "physics": cfg.env.physics,
+        "seconds": time.time() - t0,
         "device": str(jax.devices()[0])}))
     for (row, fam, split), recs in records.items():
         write_predictions(out_dir / f"predictions_{split}_{fam}_{row}.json", recs)
