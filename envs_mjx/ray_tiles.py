@@ -3,7 +3,7 @@
 All rays of a panorama start at the camera. Rays are grouped in tiles (a few pixels square); a tile's rays lie
 in a cone (axis, half-angle) and have a longest direction |v|max. A geom is a candidate of a tile when its
 bounding sphere meets the cone, and no ray of the tile can hit it before the lower bound
-lb = (|centre - origin| - bounding radius) / |v|max. Per geom type each tile tests only its k candidates of
+lb = gap / |v|max, gap the distance from the origin to the geom (boxes) or to its bounding sphere (others). Per geom type each tile tests only its k candidates of
 smallest lb (sorted by lb, ties to the lower id). The result equals the full cast (`render.cast_rays`, hence
 mjx.ray) whenever every ray of the tile hit something nearer than the (k+1)-th candidate's lb of every type
 (or the type has no (k+1)-th candidate): no geom left out can be hit first. Tiles where that fails are cast
@@ -81,18 +81,28 @@ def bounding_radius(gtype: int, size: jax.Array) -> jax.Array:
     return r * (1 + 1e-5) + 1e-6
 
 
-def candidate_bounds(origin, axis, half_angle, vmax, centre, radius, usable) -> jax.Array:
+def origin_gap(gtype: int, origin, xpos, xmat, size, radius) -> jax.Array:
+    """(G,) a lower bound of the distance from origin (3,) to any point of each geom: exact for boxes (point-box
+    distance in the box frame; walls are long, their bounding spheres loose), the bounding sphere's otherwise."""
+    if gtype == _BOX:
+        local = jnp.einsum("gij,gi->gj", xmat, origin - xpos)
+        return jnp.linalg.norm(jnp.maximum(jnp.abs(local) - size, 0.0), axis=-1) * (1 - 1e-5)
+    return jnp.maximum(jnp.linalg.norm(xpos - origin, axis=-1) - radius, 0.0)
+
+
+def candidate_bounds(origin, axis, half_angle, vmax, centre, radius, gap, usable) -> jax.Array:
     """(T, G) lower bound of any tile ray's hit parameter on each geom (inf: the geom is no candidate).
 
     origin (3,); axis (T, 3), half_angle (T,), vmax (T,) from `tile_cones`; centre (G, 3), radius (G,) bounding
-    spheres; usable (G,) bool (visible and not filtered out)."""
+    spheres; gap (G,) lower bounds of the distance from the origin (`origin_gap`); usable (G,) bool (visible
+    and not filtered out). A hit at parameter t lies t |v| <= t vmax from the origin, so t >= gap / vmax."""
     w = centre - origin
     dist = jnp.linalg.norm(w, axis=-1)                                        # (G,)
     inside = dist <= radius
     beta = jnp.arcsin(jnp.clip(radius / jnp.maximum(dist, _MINVAL), 0.0, 1.0))
     theta = _angle(w[None], axis[:, None, :])                                 # (T, G)
     meets = inside[None] | (theta <= half_angle[:, None] + beta[None])
-    lb = jnp.maximum(dist - radius, 0.0)[None] / vmax[:, None] * (1 - _LB_SHRINK)
+    lb = gap[None] / vmax[:, None] * (1 - _LB_SHRINK)
     return jnp.where(meets & usable[None], lb, jnp.inf)
 
 
@@ -141,7 +151,9 @@ def cast_tiles(m: mjx.Model, d: mjx.Data, origin: jax.Array, dirs: jax.Array, ca
             pick = jnp.broadcast_to(jnp.arange(ids.size), (t_count, ids.size))
             usable = jnp.broadcast_to(visible[sel], pick.shape)
         else:
-            lb = candidate_bounds(origin, axis, half, vmax, xpos, bounding_radius(t, size), visible[sel])
+            radius = bounding_radius(t, size)
+            gap = origin_gap(t, origin, xpos, xmat, size, radius)
+            lb = candidate_bounds(origin, axis, half, vmax, xpos, radius, gap, visible[sel])
             pick, lb_k, lb_next = _nearest(lb, k_of[t])
             usable = jnp.isfinite(lb_k)
             next_lb = jnp.minimum(next_lb, lb_next)

@@ -91,14 +91,17 @@ def _hit_ellipsoid(s, p, v):
 
 
 def _hit_box(s, p, v):
-    # the six faces in mjx.ray's order (+x, +y, +z, -x, -y, -z), each valid where the hit lies on it
+    """mjx.ray's box test on the three faces that can be hit first: per axis k the face on the origin's side
+    (sign of p_k) when the origin lies outside that slab, else the face ahead (sign of v_k); the far face of
+    an axis is hit after its near one, so the minimum is mjx.ray's minimum over all six. Each face's hit
+    parameter is computed with mjx.ray's formula for that face (same rounding)."""
     best = jnp.inf
-    for sign in (1.0, -1.0):
-        for k in range(3):
-            x = _safe_div(s[k] - p[k], v[k]) if sign > 0 else -_safe_div(s[k] + p[k], v[k])
-            i, j = [q for q in range(3) if q != k]
-            valid = (jnp.abs(p[i] + x * v[i]) <= s[i]) & (jnp.abs(p[j] + x * v[j]) <= s[j]) & (x >= 0)
-            best = jnp.minimum(best, jnp.where(valid, x, jnp.inf))
+    for k in range(3):
+        side = jnp.where(jnp.abs(p[k]) >= s[k], p[k] >= 0, v[k] >= 0)
+        x = jnp.where(side, _safe_div(s[k] - p[k], v[k]), -_safe_div(s[k] + p[k], v[k]))
+        i, j = [q for q in range(3) if q != k]
+        valid = (jnp.abs(p[i] + x * v[i]) <= s[i]) & (jnp.abs(p[j] + x * v[j]) <= s[j]) & (x >= 0)
+        best = jnp.minimum(best, jnp.where(valid, x, jnp.inf))
     return best
 
 
