@@ -55,7 +55,9 @@ class AgentConfig:
     collision_margin: float = 0.0       # contact margin of the capsule (MJX's capsule-box ignores margins)
     max_contact_geoms: int = 8          # MJX broad phase: nearest slots per geom type that get collision checks
     contact_impedance: float = 0.99     # MuJoCo solimp d of contacts (closer to 1 = harder walls)
-    solver_iterations: int = 8          # MJX constraint solver (Newton) iterations per substep
+    # MJX constraint solver (Newton) iterations (and line-search iterations) per substep: 2 leave the random
+    # walk's penetration unchanged (8 mm) and its poses within 5 mm of 8 iterations' (docs/design.md)
+    solver_iterations: int = 2
     # kinematic physics (EnvConfig.physics = "kinematic", envs_mjx.kinematic): moves per FORWARD step and
     # push-out passes after each
     kinematic_substeps: int = 4

@@ -283,7 +283,7 @@ def _check_rays(args, env, eps, stack_episodes, fns, casters) -> dict:
     of at most --ref-max-rays rays)."""
     rays = args.views * args.hw * args.hw
     chunk = max(1, min(args.ref_max_rays, 2_000_000) // rays)
-    total = max(1, -(-args.check_rays // rays))
+    total = chunk * max(1, -(-args.check_rays // (rays * chunk)))     # whole chunks: one compiled batch size
     equal = checked = fallback = 0
     worst = 0.0
     for start in range(0, total, chunk):
