@@ -55,7 +55,13 @@ class AgentConfig:
     collision_margin: float = 0.0       # contact margin of the capsule (MJX's capsule-box ignores margins)
     max_contact_geoms: int = 8          # MJX broad phase: nearest slots per geom type that get collision checks
     contact_impedance: float = 0.99     # MuJoCo solimp d of contacts (closer to 1 = harder walls)
-    solver_iterations: int = 8          # MJX constraint solver (Newton) iterations per substep
+    # MJX constraint solver (Newton) iterations (and line-search iterations) per substep: 2 leave the random
+    # walk's penetration unchanged (8 mm) and its poses within 5 mm of 8 iterations' (docs/design.md)
+    solver_iterations: int = 2
+    # kinematic physics (EnvConfig.physics = "kinematic", envs_mjx.kinematic): moves per FORWARD step and
+    # push-out passes after each
+    kinematic_substeps: int = 4
+    kinematic_passes: int = 3
 
 
 @dataclass(frozen=True)
@@ -68,6 +74,12 @@ class RenderConfig:
     max_depth: float = 10.0
     min_depth: float = 0.0              # depth is clipped to [min_depth, max_depth] (RxR-CE: 0.5, 5.0)
     views_per_pass: int = 1             # views ray-cast together (lax.map over the rest; 0 = all): bounds memory
+    # tiled: per-tile frustum culling, each tile tests only its nearest candidates per geom type (exact, with a
+    # full-list fallback for tiles the candidates cannot decide); dense: every ray against every slot
+    caster: Literal["tiled", "dense"] = "tiled"
+    tile_size: int = 8                  # tiles of tile_size x tile_size pixels (a divisor of height/width if not)
+    tile_candidates: tuple[int, int, int, int] = (32, 4, 4, 4)   # per tile: boxes, spheres, capsules, ellipsoids
+    fallback_tiles: int = 8             # undecided tiles re-cast against every geom per loop iteration
 
 
 @dataclass(frozen=True)
@@ -76,6 +88,9 @@ class EnvConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     mode: Literal["continuous", "discrete"] = "continuous"
+    # mjx: the capsule is a MuJoCo body stepped by mjx.step; kinematic: it slides along obstacles by geometric
+    # push-out (envs_mjx.kinematic), as VLN-CE's navmesh agent does
+    physics: Literal["mjx", "kinematic"] = "mjx"
     success_distance: float = 3.0
     max_episode_steps: int = 500        # VLN-CE: an episode ends after 500 low-level actions
 
