@@ -59,19 +59,22 @@ R2R_CE_VAL_UNSEEN = {"episodes": 1839, "geodesic_mean": 8.9, "geodesic_p10": 5.8
 # ------------------------------------------------------------------------------------- config hash
 _MODEL_KEYS = ("bev_size", "bev_cell", "waypoint_upsample", "waypoint_sigma", "map_latent_dim")
 _TEXT_KEYS = ("text_hidden", "text_layers", "text_heads", "text_intermediate", "text_max_positions")
-# what a stored dataset must agree on with the config of a checkpoint evaluated on it (the environment's
-# physics and rendering may change between training and evaluation; houses, episodes and targets may not)
-CHECKPOINT_COMPARE = ("data", "env.scene", "env.agent.radius", "env.agent.height", "env.agent.camera_height",
-                      "env.agent.forward_step", "env.agent.turn_angle_deg", "model")
+# the agent settings the houses' navigation graphs and the episodes' reference actions are built from; the rest of
+# `env` (physics, rendering, episode limits) may change between building, training and evaluation
+_AGENT_KEYS = ("radius", "height", "camera_height", "forward_step", "turn_angle_deg")
+# what a stored dataset must agree on with the config of a checkpoint evaluated on it
+CHECKPOINT_COMPARE = ("data", "env.scene", *(f"env.agent.{k}" for k in _AGENT_KEYS), "model")
 
 
 def data_sections(cfg) -> dict:
-    """The parts of a config (a Config or its to_dict) that shape the data (the top-level training `seed` is not
-    one of them)."""
+    """The parts of a config (a Config, its to_dict, or a dataset manifest's stored sections) that shape the data:
+    data, env.scene, the agent's size and action step, and the model's target sizes (not the training `seed`, the
+    physics or the renderer, so `--set env.physics=kinematic` uses the same dataset)."""
     d = cfg if isinstance(cfg, dict) else to_dict(cfg)
-    m = d["model"]
+    m, agent = d["model"], d["env"]["agent"]
     keys = _MODEL_KEYS + (_TEXT_KEYS if d["data"]["map_text_encoder"] == "random" else ())
-    return {"env": d["env"], "data": d["data"], "model": {k: m[k] for k in keys}}
+    return {"env": {"scene": d["env"]["scene"], "agent": {k: agent[k] for k in _AGENT_KEYS if k in agent}},
+            "data": d["data"], "model": {k: m[k] for k in keys if k in m}}
 
 
 def config_hash(cfg: Config) -> str:
@@ -100,6 +103,8 @@ def dataset_differences(root, config: dict, compare=CHECKPOINT_COMPARE) -> list[
     """Fields (dotted, both values) where the dataset in `root` was built with other settings than `config` (a
     to_dict config, e.g. a checkpoint's) under the `compare` prefixes; [] when they agree."""
     stored = ds.load_manifest(root).get("config", {})
+    if {"env", "data", "model"} <= set(stored):
+        stored = data_sections(stored)      # a manifest written when more of `env` was stored keeps working
     return [d.replace("checkpoint=", "dataset=", 1) for d in
             config_differences(stored, data_sections(config), compare=compare)]
 

@@ -550,6 +550,10 @@ def test_good_inputs_pass_the_same_checks(world, tmp_path):
     other = BD.dataset_name(get_config("tiny", ["data.episode_seed=3"]))
     assert other.startswith("tiny-data-") and other != BD.dataset_name(get_config("tiny", ["data.episode_seed=4"]))
     assert BD.dataset_name(get_config("tiny", ["seed=3", "optim.lr=1e-3"])) == "tiny"    # training-only settings
+    # physics and rendering do not shape the data; the agent's size and action step do
+    assert BD.dataset_name(get_config("tiny", ["env.physics=kinematic", "env.render.caster=dense",
+                                               "env.agent.solver_iterations=8"])) == "tiny"
+    assert BD.dataset_name(get_config("tiny", ["env.agent.forward_step=0.5"])) != "tiny"
 
 
 def test_command_lines_print_one_line_and_exit_2(world, tmp_path):
