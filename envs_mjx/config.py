@@ -74,9 +74,12 @@ class RenderConfig:
     max_depth: float = 10.0
     min_depth: float = 0.0              # depth is clipped to [min_depth, max_depth] (RxR-CE: 0.5, 5.0)
     views_per_pass: int = 1             # views ray-cast together (lax.map over the rest; 0 = all): bounds memory
-    # tiled: per-tile frustum culling, each tile tests only its nearest candidates per geom type (exact, with a
-    # full-list fallback for tiles the candidates cannot decide); dense: every ray against every slot
-    caster: Literal["tiled", "dense"] = "tiled"
+    # dense: every ray against every slot; tiled: per-tile frustum culling, each tile tests only its nearest
+    # candidates per geom type, with a full-list fallback for tiles the candidates cannot decide. Not the default:
+    # rendered inside the packed pretraining batch, the tiled caster's images differ from those it renders a step
+    # at a time (tests/test_pretrain_layout.py agrees with dense and not with tiled), so it is not exact in every
+    # batched use yet
+    caster: Literal["tiled", "dense"] = "dense"
     tile_size: int = 8                  # tiles of tile_size x tile_size pixels (a divisor of height/width if not)
     tile_candidates: tuple[int, int, int, int] = (32, 4, 4, 4)   # per tile: boxes, spheres, capsules, ellipsoids
     fallback_tiles: int = 8             # undecided tiles re-cast against every geom per loop iteration

@@ -172,7 +172,7 @@ def test_misses_and_parked_slots_invisible(templates, casters):
 
 
 # ------------------------------------------------------------------------------------- tiled caster
-TILED = RenderConfig(num_views=4, height=16, width=16)      # 4 x 16 x 16 = NRAYS rays, 16 tiles of 8 x 8
+TILED = RenderConfig(num_views=4, height=16, width=16, caster="tiled")   # 4 x 16 x 16 = NRAYS rays, 16 tiles of 8 x 8
 
 
 def _tiled_panorama(cfg: RenderConfig, body: int):
