@@ -9,9 +9,9 @@ split in the VLN-CE format, one picture per family, and a manifest with statisti
 Atomic and resumable: everything is built in `data/.NAME.build-<hash>/` (per-file atomic writes, so an
 interrupted build resumes there, keeping finished houses and embedded texts) and renamed to `data/NAME`
 at the end. A build that would leave a split of some family without episodes fails before anything is renamed
-into place. The hash covers the config sections that shape the data (env, data with its episode_seed, the model's BEV /
-waypoint / latent sizes and, for a random text encoder, its sizes) and the source files that generate it,
-so a rerun with the same config and code only prints the summary.
+into place. The hash covers the config sections that shape the data (`data_sections`: env.scene, the agent's size
+and action step, data with its episode_seed, the model's BEV / waypoint / latent sizes and, for a random text
+encoder, its sizes) and the source files that generate it, so a rerun with the same config and code only prints the summary.
 
 The map descriptions (`template_text` targets) are embedded here by the frozen sentence encoder
 (`p3nav_jax.text`, all-MiniLM-L6-v2 or, with data.map_text_encoder='random', a small random BERT), the one
