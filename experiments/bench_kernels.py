@@ -15,7 +15,7 @@ graph     graph memory at graph_max_nodes slots, `graphs` random graphs (vmapped
 Each row: compile time (trace + lower + XLA) apart from the call time (mean of `repeats` calls after one warm-up),
 and from `compiled.as_text()` the kernel-like instructions, the kernels one call launches (`expanded`: loop
 bodies times their trip counts; a lower bound where a loop's trip count depends on the data), and the while
-loops (data-dependent ones: a host round trip per iteration on a GPU); see `experiments.hlo_counts`. The table
+loops (data-dependent ones: a host round trip per iteration on a GPU); see `experiments.hlo_stats`. The table
 ends with old / new ratios; the JSON holds every figure.
 """
 from __future__ import annotations
@@ -30,9 +30,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from .configs import add_config_arguments
-from .hlo_counts import hlo_kernel_counts
+from .hlo_stats import hlo_stats
 
 MATCHING_VARIANTS = ("dijkstra/scan", "closure/scan", "closure/batched", "dijkstra/batched")
+
+
+def kernel_counts(text: str) -> dict:
+    """The row's program fields from `hlo_stats` with data-dependent loops run zero times: kernels (kernel-like
+    instructions in the text), expanded (kernels one call launches outside data-dependent loops), while_loops,
+    data_dependent_loops and data_dependent_iteration_kernels (per such loop: kernels of one iteration)."""
+    s = hlo_stats(text, unknown_trips=0)
+    return {"kernels": s.instructions, "expanded": s.kernels, "while_loops": s.while_loops,
+            "data_dependent_loops": s.unknown_trip_counts,
+            "data_dependent_iteration_kernels": [int(k) for k in s.loop_iteration_kernels], "hlo_flops": s.flops}
 
 
 def _measure(name: str, fn, args: tuple, repeats: int) -> tuple[dict, object]:
@@ -42,7 +52,7 @@ def _measure(name: str, fn, args: tuple, repeats: int) -> tuple[dict, object]:
     compiled, times = compile_timed(jax.jit(fn), args)
     first, call, out = _timed(compiled, *args, repeats=max(repeats, 1))
     row = {"name": name, "compile_s": times["compile_s"], "xla_compile_s": times["xla_compile_s"],
-           "first_call_s": first, "call_s": call, **hlo_kernel_counts(compiled.as_text())}
+           "first_call_s": first, "call_s": call, **kernel_counts(compiled.as_text())}
     print(json.dumps(row), flush=True)
     return row, out
 

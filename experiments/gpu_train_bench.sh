@@ -10,7 +10,9 @@
 #   LIMIT (s, default 420): wall budget of the benchmark (the install and a ~20 s data build come before it).
 #   CONFIG (paper); NO_INSTALL (unset) to try it on a CPU (CONFIG=tiny NO_INSTALL=1 ITERS=1).
 #   ITERS (3); PROGRAMS (packed:bfloat16,scan:float32); TRAIN_HOUSES (2: a pretraining batch needs 12 episodes).
-#   SETS: extra --set overrides for both programs (e.g. "--set train.perceive_chunk=24").
+#   SETS: extra --set overrides for the data build and both programs (e.g. "--set train.perceive_chunk=24"; with
+#         "--set model.text_encoder=random --set data.map_text_encoder=random" a random text encoder of the same
+#         size, the same FLOPs, needs only the tokenizer files of .textmodel, not its weights).
 set -u
 T0=$(date +%s)
 LIMIT=${LIMIT:-420}
@@ -20,7 +22,7 @@ mkdir -p "$OUT"
 . "$(dirname "$0")/gpu_common.sh"
 gpu_install || exit 1
 D="--set data.train_houses=${TRAIN_HOUSES:-2} --set data.val_unseen_houses=1 --set data.test_unseen_houses=1"
-gpu_build_data "$OUT/build.log" $D || exit 1
+gpu_build_data "$OUT/build.log" $D ${SETS:-} || exit 1
 gpu_xla_env
 timeout "$LIMIT" python3 -m experiments.bench_train --config "$CONFIG" $D ${SETS:-} --phase pretrain \
   --iters "${ITERS:-3}" --programs "${PROGRAMS:-packed:bfloat16,scan:float32}" --json "$OUT/bench_train.json" 2>&1 \

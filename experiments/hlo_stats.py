@@ -5,8 +5,10 @@ XLA's own `cost_analysis()` visits a while loop's body once, so for a training s
 `lax.scan` over planning steps it under-counts by about the trip count. Here every computation that runs as
 control flow (the entry, while bodies and conditions, conditional branches, calls) is weighted by how often it
 runs: a while body by its `known_trip_count` (XLA records it for loops with a static bound, as `lax.scan` and
-`fori_loop` with static bounds lower to; a loop without one counts once and is reported in
-`unknown_trip_counts`), its condition by trip count + 1, a conditional by its most expensive branch (only one
+`fori_loop` with static bounds lower to; a loop without one, a data-dependent loop, runs `unknown_trips` times
+(default 1), is reported in `unknown_trip_counts`, and its kernels per iteration (body and condition, nested
+loops expanded) in `loop_iteration_kernels`, for a caller that knows the iterations), its condition by trip
+count + 1, a conditional by its most expensive branch (only one
 runs; `lax.switch` over the auxiliary tasks is an upper bound then).
 
 FLOPs: 2 * (output elements) * (contracted elements) for `dot` and `convolution` ops, wherever they sit (fused
@@ -38,7 +40,9 @@ class HloStats(NamedTuple):
     flops: float                 # matmul + convolution FLOPs per call, loops weighted by trip counts
     kernels: float               # launched kernels per call, the same weighting
     while_loops: int             # while instructions in the program
-    unknown_trip_counts: int     # of them, without a known trip count (counted once)
+    unknown_trip_counts: int     # of them, without a known trip count (counted `unknown_trips` times)
+    instructions: int            # kernel-launching instructions in the program text, each counted once
+    loop_iteration_kernels: tuple  # per loop without a known trip count: kernels of one iteration
 
 
 class _Instr(NamedTuple):
@@ -177,11 +181,12 @@ def _instr_flops(ins: _Instr, shapes: dict) -> float:
     return 0.0
 
 
-def hlo_stats(text: str) -> HloStats:
-    """HloStats of an optimised HLO module's text (module docstring)."""
+def hlo_stats(text: str, unknown_trips: int = 1) -> HloStats:
+    """HloStats of an optimised HLO module's text (module docstring); unknown_trips: the iterations assumed for
+    loops without a known trip count (0 gives the part of the program whose launches the text fixes)."""
     comps, entry = _parse(text)
     shapes = {c: {i.name: _dims(i.shape) for i in ins} for c, ins in comps.items()}
-    loops = {"n": 0, "unknown": 0}
+    loops = {"n": 0, "unknown": 0, "instructions": 0, "per_iteration": []}
     memo: dict = {}
 
     def fused_flops(comp: str) -> float:
@@ -202,11 +207,12 @@ def hlo_stats(text: str) -> HloStats:
             if ins.op == "while":
                 loops["n"] += 1
                 trip = _backend(ins.attrs).get("known_trip_count", {}).get("n")
-                if trip is None:
-                    loops["unknown"] += 1
-                n = int(trip) if trip is not None else 1
+                n = int(trip) if trip is not None else unknown_trips
                 bf, bk = run(_called(ins.attrs, "body")[0])
                 cf, ck = run(_called(ins.attrs, "condition")[0])
+                if trip is None:
+                    loops["unknown"] += 1
+                    loops["per_iteration"].append(bk + ck)
                 flops += n * bf + (n + 1) * cf
                 kernels += n * bk + (n + 1) * ck
             elif ins.op == "conditional":
@@ -224,11 +230,13 @@ def hlo_stats(text: str) -> HloStats:
                 for c in _called(ins.attrs, "calls"):
                     flops += fused_flops(c)
                 kernels += ins.op not in _NO_KERNEL
+                loops["instructions"] += ins.op not in _NO_KERNEL
         memo[comp] = (flops, kernels)
         return memo[comp]
 
     flops, kernels = run(entry)
-    return HloStats(flops=flops, kernels=kernels, while_loops=loops["n"], unknown_trip_counts=loops["unknown"])
+    return HloStats(flops=flops, kernels=kernels, while_loops=loops["n"], unknown_trip_counts=loops["unknown"],
+                    instructions=loops["instructions"], loop_iteration_kernels=tuple(loops["per_iteration"]))
 
 
 def compiled_stats(compiled) -> dict:

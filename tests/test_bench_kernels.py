@@ -1,10 +1,10 @@
-"""experiments.hlo_counts on a hand-written HLO module and on compiled loops; bench_kernels' argument errors."""
+"""bench_kernels' program counts (`experiments.hlo_stats` with data-dependent loops apart) on a hand-written HLO
+module and on compiled loops; bench_kernels' argument errors."""
 import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments.bench_kernels import main
-from experiments.hlo_counts import hlo_kernel_counts
+from experiments.bench_kernels import kernel_counts as hlo_kernel_counts, main
 
 MODULE = """HloModule m
 
@@ -45,10 +45,12 @@ ENTRY %main (x: f32[4]) -> f32[4] {
 
 def test_counts_of_a_hand_written_module():
     got = hlo_kernel_counts(MODULE)
-    # entry: custom-call + fusion; each loop: body fusion + add, condition compare (the fused sine is not apart)
-    assert got["kernels"] == 2 + 2 * 3
-    assert got["expanded"] == 2 + 7 * 2 + 8 * 1          # the second loop's trip count is unknown: not counted
-    assert (got["fusions"], got["custom_calls"], got["while_loops"], got["data_dependent_loops"]) == (3, 1, 2, 1)
+    # entry: custom-call + fusion; the loops' shared body: fusion + add, condition: compare (the fused sine is not
+    # apart); the text's instructions count once each
+    assert got["kernels"] == 2 + 2 + 1
+    # the second loop's trip count is unknown: its body counts 0 times, its condition once (it runs at least once)
+    assert got["expanded"] == 2 + 7 * 2 + 8 * 1 + 1
+    assert (got["while_loops"], got["data_dependent_loops"]) == (2, 1)
     assert got["data_dependent_iteration_kernels"] == [3]
 
 
