@@ -41,6 +41,7 @@ from p3nav_jax import model as M
 
 from . import eval_data as D
 from . import eval_policies as EP
+from . import instruction_shuffle as IS
 from . import rollout as R
 from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
@@ -347,7 +348,7 @@ def _check_prepared(prep: Prepared, split: str, record: bool) -> None:
 def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", *, policy: str = "model",
                    root=None, max_episodes: int | None = None, record: bool = False, key=None,
                    progress: bool = False, prepared: Prepared | None = None,
-                   episode_ids: Iterable[str] | None = None) -> tuple[dict, list[dict]]:
+                   episode_ids: Iterable[str] | None = None, instructions: str = "true") -> tuple[dict, list[dict]]:
     """Evaluate one family on one split.
 
     cfg: experiments Config; params: the model's parameters (`p3nav_jax.model.init` tree; ignored by the
@@ -355,8 +356,11 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     family 'r2r' | 'rxr' | 'reverie' (or the full names); policy in rollout.POLICIES; root: dataset folder or
     its parent (default {train.data_root}, built if missing); max_episodes (default cfg.eval.max_episodes, 0 =
     all); record: keep the model's per-step outputs in the records (pictures); prepared: `prepare(...)` of this
-    split, shared between calls; episode_ids: evaluate only these episodes.
-    -> (metrics: {metric: mean, 'sr_ci', 'spl_ci': [lo, hi], 'n', 'family', 'split', 'policy', 'seconds'},
+    split, shared between calls; episode_ids: evaluate only these episodes; instructions 'true' (the episodes' own)
+    or 'shuffled' (each replaced by the instruction of another path in the same house, `instruction_shuffle`,
+    from cfg.eval.seed; episodes whose house has no other path are left out and counted in 'dropped').
+    -> (metrics: {metric: mean, 'sr_ci', 'spl_ci': [lo, hi], 'n', 'family', 'split', 'policy', 'instructions',
+        'dropped', 'seconds'},
         records: one dict per episode: episode_id, metrics, path (T, 3) world poses, stopped, planning_steps,
         actions, pred_object, target_object, final_vp, instruction [, trace, records]).
     """
@@ -373,8 +377,14 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
             raise UserError(f"{fam} {split}: no episode(s) {missing} (episode ids of the split: "
                             f"{', '.join(list(by_id)[:5])}{' ...' if len(by_id) > 5 else ''})")
         episodes = [by_id[i] for i in wanted]
+    if instructions not in IS.MODES:
+        raise ValueError(f"instructions = {instructions!r}: expected one of {IS.MODES}")
+    dropped: list[str] = []
+    if instructions == "shuffled":
+        episodes, dropped = IS.shuffle_episodes(episodes, cfg.eval.seed)
     if not episodes:
-        raise ValueError(f"{fam} {split}: no episodes")
+        raise ValueError(f"{fam} {split}: no episodes" + (f" ({len(dropped)} dropped: no house with another path)"
+                                                          if dropped else ""))
     t0 = time.time()
     bar = None
     if progress:
@@ -387,7 +397,10 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     records = _episode_records(fam, batches, record)
     per_ep = {k: np.array([r["metrics"][k] for r in records]) for k in records[0]["metrics"]}
     metrics = aggregate_family(fam, per_ep, cfg.eval.bootstrap_samples, cfg.eval.bootstrap_seed)
-    metrics.update(family=fam, split=split, policy=policy, seconds=time.time() - t0)
+    metrics.update(family=fam, split=split, policy=policy, instructions=instructions, dropped=len(dropped),
+                   seconds=time.time() - t0)
+    for r in records:
+        r["instructions"] = instructions
     return metrics, records
 
 
@@ -413,24 +426,32 @@ def warm_up(cfg, split: str = "val_unseen", family: str = "r2r", *, root=None, r
 def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "reverie"), policies=("model",), *,
              root=None, max_episodes: int | None = None, record: bool = False, key=None, progress: bool = False,
              name_of: Callable[[str], str] | None = None, sizes: D.Sizes | None = None,
-             prepared: Prepared | None = None) -> tuple[dict, dict]:
+             prepared: Prepared | None = None, instructions: Iterable[str] = ("true",)) -> tuple[dict, dict]:
     """Every (policy, family) of one split through ONE compiled program (`sizes`: see prepare; `prepared`: a
     `prepare(...)` of this split to use instead of making one, e.g. when the caller draws pictures after).
+    instructions: the model's rows, 'true' and / or 'shuffled' (`evaluate_split`); the baselines do not read the
+    instruction and get one row each.
     -> (results {row name: {family: {split: metrics}}} for `format_tables`, records {(row, family): records});
-    row name = name_of(policy) (default: 'P3Nav' for the model, the policy name otherwise)."""
+    row name = name_of(policy) (default: 'P3Nav' for the model, the policy name otherwise), with ', shuffled
+    instructions' appended for the model's shuffled row (`instruction_shuffle.row_name`)."""
     prep = prepared or prepare(cfg, split, root, max_episodes, record, sizes=sizes)
     name_of = name_of or (lambda p: "P3Nav" if p == "model" else p)
+    modes = [m for m in IS.MODES if m in tuple(instructions)]
+    if not modes or len(modes) != len(set(instructions)):
+        raise ValueError(f"instructions = {tuple(instructions)}: expected a non-empty subset of {IS.MODES}")
     results, records = {}, {}
     for policy in policies:
-        row = name_of(policy)
-        for f in families:
-            fam = D.canonical_family(f)
-            if not _family_episodes(cfg, prep, fam):
-                continue
-            m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
-                                     progress=progress, prepared=prep)
-            results.setdefault(row, {}).setdefault(fam, {})[split] = m
-            records[(row, fam)] = recs
+        for mode in (modes if policy == "model" else ["true"]):
+            row = IS.row_name(name_of(policy), mode)
+            for f in families:
+                fam = D.canonical_family(f)
+                eps = _family_episodes(cfg, prep, fam)
+                if not eps or (mode == "shuffled" and not IS.shuffle_episodes(eps, cfg.eval.seed)[0]):
+                    continue
+                m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
+                                         progress=progress, prepared=prep, instructions=mode)
+                results.setdefault(row, {}).setdefault(fam, {})[split] = m
+                records[(row, fam)] = recs
     return results, records
 
 
@@ -463,13 +484,15 @@ def vlnce_metrics(records: list[dict]) -> dict[str, dict]:
             for r in records}
 
 
-def write_vlnce_metrics(out_dir, stem: str, records: list[dict]) -> tuple[Path, Path]:
+def write_vlnce_metrics(out_dir, stem: str, records: list[dict], extra: dict | None = None) -> tuple[Path, Path]:
     """per_episode_{stem}.json ({episode_id: metrics}) and stats_{stem}.json (the means under VLN-CE's keys and
-    "episodes"), as VLN-CE's evaluation writes them -> the two paths."""
+    "episodes", plus `extra`, e.g. which instructions the agent read), as VLN-CE's evaluation writes them -> the
+    two paths."""
     per = vlnce_metrics(records)
     keys = list(next(iter(per.values()))) if per else []
     stats = {k: float(np.mean([m[k] for m in per.values()])) for k in keys}
     stats["episodes"] = len(per)
+    stats.update(extra or {})
     paths = Path(out_dir) / f"per_episode_{stem}.json", Path(out_dir) / f"stats_{stem}.json"
     ds.atomic_write_json(paths[0], per, indent=1)
     ds.atomic_write_json(paths[1], stats, indent=1)
@@ -509,6 +532,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--data", default=None, help="dataset folder or its parent (default train.data_root); must exist")
     ap.add_argument("--build-data", action="store_true", help="build the config's dataset when it is missing")
     ap.add_argument("--max-episodes", type=int, default=None, help="first N episodes per family (0 = all)")
+    ap.add_argument("--instructions", default="true", help="the model's rows: true (the episodes' own), shuffled "
+                    "(each replaced by the instruction of another path in the same house, from eval.seed; a row "
+                    "'P3Nav, shuffled instructions') or true,shuffled (both rows in one table)")
     ap.add_argument("--out", default=None, help="output folder (default {eval.out_dir}/NAME/eval/SPLIT)")
     return ap
 
@@ -549,6 +575,10 @@ def main(argv=None) -> dict:
     splits = _splits(args.split or cfg.eval.split)
     families = _families(args.family)
     policies = _policies(args.policy)
+    modes = IS.parse_instructions(args.instructions)
+    if "shuffled" in modes and "model" not in policies:
+        raise UserError(f"--instructions {args.instructions}: shuffled instructions need --policy model (the "
+                        f"baselines do not read the instruction)")
     if args.max_episodes is not None and args.max_episodes < 0:
         raise UserError(f"--max-episodes must be >= 0, got {args.max_episodes}")
     out_dir = Path(args.out) if args.out else Path(cfg.eval.out_dir) / cfg.name / "eval" / "_".join(splits)
@@ -574,7 +604,7 @@ def main(argv=None) -> dict:
     sizes = merge_sizes(*(split_sizes(cfg, root, s, make_tokenizer(cfg), n_max) for s in splits))
     for split in splits:
         res, recs = evaluate(cfg, params, split, families, policies, root=root, max_episodes=args.max_episodes,
-                             progress=True, sizes=sizes)
+                             progress=True, sizes=sizes, instructions=modes)
         for row, fams in res.items():
             for fam, by_split in fams.items():
                 results.setdefault(row, {}).setdefault(fam, {}).update(by_split)
@@ -586,11 +616,17 @@ def main(argv=None) -> dict:
     (out_dir / "tables.md").write_text(md + "\n")
     ds.atomic_write_json(out_dir / "results.json", results_to_json(results, meta={
         "config": cfg.name, "splits": splits, "checkpoint": args.checkpoint, "physics": cfg.env.physics,
-        "seconds": time.time() - t0,
+        "instructions": modes, "instruction_seed": cfg.eval.seed, "seconds": time.time() - t0,
         "device": str(jax.devices()[0])}))
     for (row, fam, split), recs in records.items():
-        write_predictions(out_dir / f"predictions_{split}_{fam}_{row}.json", recs)
-        write_vlnce_metrics(out_dir, f"{split}_{fam}_{row}", recs)
+        # the file names say which instructions the agent read: ..._P3Nav.json, ..._P3Nav-shuffled.json
+        tag = IS.file_tag(row)
+        write_predictions(out_dir / f"predictions_{split}_{fam}_{tag}.json", recs)
+        m = results[row][fam][split]
+        # the true rows' stats stay VLN-CE's form (metric means and "episodes"); the shuffled row's say so inside
+        extra = ({"instructions": "shuffled", "dropped_episodes": int(m.get("dropped", 0))}
+                 if m.get("instructions") == "shuffled" else None)
+        write_vlnce_metrics(out_dir, f"{split}_{fam}_{tag}", recs, extra=extra)
     print(f"wrote {out_dir}/tables.md, results.json, predictions_*.json, per_episode_*.json and stats_*.json "
           f"({time.time() - t0:.0f} s)")
     return results

@@ -9,6 +9,8 @@ them: rates in [0, 1] (printed x 100 as the paper does), NE in metres, optional 
 - Ablation tables (paper Tables 4-7, `format_ablation`): validation unseen, SynREVERIE SR, SPL | SynR2R-CE SR, SPL |
   SynRxR-CE SR, SPL, nDTW, SDTW, one row per variant.
 Markdown has no multi-column headers, so the group goes into each column title ("R2R-CE SR↑").
+- A row evaluated with shuffled instructions (metrics 'instructions' == 'shuffled', `experiments.instruction_shuffle`)
+  gets a note under the tables saying what it is and how many episodes it left out ('dropped').
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-__all__ = ["format_tables", "format_table1", "format_table2", "format_ablation", "results_to_json", "cell",
+__all__ = ["format_tables", "format_table1", "format_table2", "shuffled_note", "format_ablation", "results_to_json", "cell",
            "SPLIT_TITLES", "ABLATION_COLUMNS"]
 
 SPLIT_TITLES = {"val_unseen": "Validation Unseen", "test_unseen": "Test Unseen", "val_seen": "Validation Seen",
@@ -103,8 +105,25 @@ def format_tables(results: dict) -> str:
     results: {row name: {family: {split: metrics}}} (see the module docstring)."""
     if not isinstance(results, dict):
         raise ValueError("results must be a dict {row name: {family: {split: metrics}}}")
-    parts = [p for p in (format_table1(results), format_table2(results)) if p]
+    parts = [p for p in (format_table1(results), format_table2(results), shuffled_note(results)) if p]
     return "\n\n".join(parts) if parts else "(no results)"
+
+
+def shuffled_note(results: dict) -> str:
+    """One line per row evaluated with shuffled instructions: what the row is, and the episodes it left out per
+    family and split (their house has no other path to take an instruction from); '' when there is none."""
+    lines = []
+    for name, res in results.items():
+        runs = [(f, s, m) for f, by_split in res.items() for s, m in by_split.items()
+                if isinstance(m, dict) and m.get("instructions") == "shuffled"]
+        if not runs:
+            continue
+        left = ", ".join(f"{_SHORT.get(f, f)} {SPLIT_TITLES.get(s, s)} {int(m.get('dropped', 0))} of "
+                         f"{int(m.get('dropped', 0)) + int(m.get('n', 0))}" for f, s, m in runs)
+        lines.append(f"*{name}*: the same model with each episode's instruction replaced by the instruction of "
+                     f"another path in the same house (start, house and goal unchanged); episodes left out because "
+                     f"their house has no other path: {left}.")
+    return "\n".join(lines)
 
 
 def format_ablation(title: str, first_column: str, rows: dict, split: str = "val_unseen") -> str:

@@ -1,0 +1,122 @@
+"""Shuffled instructions: does the model follow the instruction, or only walk a prior of the house?
+
+`python -m experiments.evaluate --instructions shuffled` (or `true,shuffled`, both rows in one table) evaluates
+the model with each episode's instruction replaced by the instruction of ANOTHER path in the SAME house: the
+start pose, the house and the goal the metrics score against stay those of the episode, only the text changes.
+A model that reads the instruction should lose much of its SR; a language-blind walking prior keeps it.
+
+- Same house: a donor from another house would describe rooms and objects that are not there, which tests
+  something else (robustness to nonsense), not whether the text steers the agent.
+- Another path: R2R keeps several instructions per path, and a donor of the same path would describe the same
+  route. The path key of an episode (`path_key`) is its reference viewpoints and, for SynREVERIE, its target
+  object (REVERIE's text names the target only, so two starts of one target share their instruction's meaning).
+- A permutation where one exists (`derangement_within_houses`): every instruction of the house is used exactly
+  once, so the shuffled row sees the same distribution of instructions as the true one. It exists when no path
+  holds more than half of the house's episodes; otherwise each episode draws a donor of another path at random
+  (with replacement).
+- Dropped: an episode whose house has no other path has no donor. It is left out of the shuffled row (rather than
+  kept with its own instruction, which would inflate the row towards the true one), and the count is reported
+  (metrics 'dropped', the table's note).
+- Deterministic: the donors are a function of the episodes' order, their house and path keys and `eval.seed`
+  (per house `np.random.default_rng([seed, crc32(house)])`, no Python `hash`, which is salted per process).
+"""
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from typing import Hashable, Sequence
+
+import numpy as np
+
+from .user_errors import UserError
+
+__all__ = ["MODES", "SHUFFLED_SUFFIX", "parse_instructions", "derangement_within_houses", "path_key",
+           "shuffle_episodes", "row_name", "file_tag"]
+
+MODES = ("true", "shuffled")
+SHUFFLED_SUFFIX = ", shuffled instructions"
+
+
+def parse_instructions(text: str) -> list[str]:
+    """`--instructions` value -> the modes in order, duplicates removed: 'true', 'shuffled', 'true,shuffled'.
+    UserError (one line, naming the option and the expected form) for anything else."""
+    modes = [m.strip() for m in str(text).split(",")]
+    if not modes or any(m not in MODES for m in modes):
+        raise UserError(f"--instructions {text!r}: expected true, shuffled or both comma-separated "
+                        f"(true,shuffled)")
+    return list(dict.fromkeys(modes))
+
+
+def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashable], seed: int) -> np.ndarray:
+    """(n,) int64 donor index of each of n episodes: an episode of the same house with another path key, or -1
+    where the house has a single path. houses, paths: (n,) hashable keys (a path key only compares within its
+    house); seed: eval.seed.
+
+    Per house, with n_h episodes in groups of equal path key, m the largest group: when 2 m <= n_h the donors are a
+    permutation of the house's episodes (the groups laid out contiguously in a random order, each shuffled, then
+    a cyclic shift by d, d uniform in [m, n_h - m]: a group of size s <= m is left by any shift with
+    s <= d <= n_h - s, so no episode receives an instruction of its own path); otherwise uniform draws from the
+    other paths' episodes, with replacement (no permutation exists)."""
+    n = len(houses)
+    if len(paths) != n:
+        raise ValueError(f"houses, paths: expected equal lengths, got {n} and {len(paths)}")
+    donor = np.full(n, -1, np.int64)
+    by_house: dict = {}
+    for i, h in enumerate(houses):
+        by_house.setdefault(h, []).append(i)
+    for h, idx in by_house.items():
+        groups: dict = {}
+        for i in idx:
+            groups.setdefault(paths[i], []).append(i)
+        if len(groups) < 2:
+            continue
+        rng = np.random.default_rng([int(seed), zlib.crc32(repr(h).encode())])
+        glist = [groups[k] for k in groups]
+        m = max(len(g) for g in glist)
+        if 2 * m <= len(idx):
+            order = []
+            for g in rng.permutation(len(glist)):
+                order += [glist[g][k] for k in rng.permutation(len(glist[g]))]
+            d = int(rng.integers(m, len(order) - m + 1))
+            for k, i in enumerate(order):
+                donor[i] = order[(k + d) % len(order)]
+        else:
+            for i in idx:
+                others = [j for j in idx if paths[j] != paths[i]]
+                donor[i] = others[int(rng.integers(len(others)))]
+    return donor
+
+
+def path_key(ep) -> tuple:
+    """What makes two episodes of a house the same path (an `eval_data.HostEpisode`): the reference viewpoints
+    (rounded to the millimetre) and the target object (SynREVERIE; -1 elsewhere). For SynREVERIE the target
+    alone: its instruction names the target, whatever the start."""
+    if ep.target_object >= 0:
+        return ("target", int(ep.target_object))
+    return ("path", tuple(np.round(np.asarray(ep.ref_viewpoints, np.float64), 3).ravel().tolist()))
+
+
+def shuffle_episodes(episodes: list, seed: int) -> tuple[list, list[str]]:
+    """HostEpisodes with their instructions replaced by their donors' (`derangement_within_houses` over the
+    scene ids and `path_key`s) -> (the shuffled episodes, each a copy whose `instruction` is the donor's, in the
+    input order; the ids of the dropped episodes, whose house has no other path). Nothing else changes: start,
+    goal and every metric's reference are the episode's own."""
+    donor = derangement_within_houses([e.scene_id for e in episodes], [path_key(e) for e in episodes], seed)
+    out, dropped = [], []
+    for e, j in zip(episodes, donor):
+        if j < 0:
+            dropped.append(e.episode_id)
+            continue
+        out.append(dataclasses.replace(e, instruction=episodes[j].instruction))
+    return out, dropped
+
+
+def row_name(base: str, mode: str) -> str:
+    """Table row of a model row under an instruction mode: 'P3Nav' / 'P3Nav, shuffled instructions'."""
+    return base if mode == "true" else base + SHUFFLED_SUFFIX
+
+
+def file_tag(row: str) -> str:
+    """The row's name in output file names (no spaces or commas): 'P3Nav, shuffled instructions' ->
+    'P3Nav-shuffled'; other rows unchanged."""
+    return row[:-len(SHUFFLED_SUFFIX)] + "-shuffled" if row.endswith(SHUFFLED_SUFFIX) else row

@@ -1,0 +1,166 @@
+"""Shuffled instructions (`experiments.instruction_shuffle`, `evaluate --instructions`): the donors are a derangement
+within houses (same house, another path; a permutation wherever one exists), deterministic per seed; the rollout
+reads the donor's text; the table gets the extra row and its note; the output files say which row is which.
+No program is compiled: the rollout is replaced by a host function of the instruction it is handed."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from experiments import evaluate as EV
+from experiments import instruction_shuffle as IS
+from experiments import tables as TB
+from experiments.configs import get_config
+from experiments.user_errors import UserError
+
+CFG = get_config("tiny")
+
+
+# -------------------------------------------------------------------------------------------- the donors
+episodes_st = st.lists(st.tuples(st.integers(0, 3), st.integers(0, 3)), min_size=0, max_size=24)
+
+
+def _check(houses, paths, donor):
+    n = len(houses)
+    assert donor.shape == (n,)
+    for h in set(houses):
+        idx = [i for i in range(n) if houses[i] == h]
+        n_paths = len({paths[i] for i in idx})
+        if n_paths < 2:
+            assert all(donor[i] == -1 for i in idx)           # no other path: dropped
+            continue
+        for i in idx:
+            j = donor[i]
+            assert 0 <= j < n and houses[j] == h and paths[j] != paths[i]
+        largest = max(Counter(paths[i] for i in idx).values())
+        if 2 * largest <= len(idx):                            # a permutation exists: each instruction used once
+            assert sorted(donor[i] for i in idx) == idx
+
+
+@given(episodes_st, st.integers(0, 2 ** 31 - 1))
+def test_donors_are_a_derangement_within_houses(eps, seed):
+    houses = [f"houses/{h:06d}.glb" for h, _ in eps]
+    paths = [("path", h, p) for h, p in eps]
+    donor = IS.derangement_within_houses(houses, paths, seed)
+    _check(houses, paths, donor)
+    assert np.array_equal(donor, IS.derangement_within_houses(houses, paths, seed))       # same seed, same shuffle
+
+
+def test_seed_changes_the_shuffle_and_bad_lengths_fail():
+    houses = ["a"] * 12
+    paths = [k // 2 for k in range(12)]                        # 6 paths, 2 instructions each
+    shuffles = {tuple(IS.derangement_within_houses(houses, paths, s)) for s in range(8)}
+    assert len(shuffles) > 1
+    for d in shuffles:
+        _check(houses, paths, np.array(d))
+    with pytest.raises(ValueError, match="equal lengths"):
+        IS.derangement_within_houses(["a", "b"], [0], 0)
+
+
+@dataclasses.dataclass
+class _Ep:
+    """The HostEpisode fields the shuffle reads."""
+    episode_id: str
+    scene_id: str
+    instruction: str
+    ref_viewpoints: np.ndarray
+    target_object: int = -1
+
+
+def _episodes():
+    """House A: 3 paths x 2 instructions; house B: one path (2 instructions, dropped); house C: REVERIE, two starts
+    of target 4 (one instruction meaning) and one of target 5."""
+    out = []
+    for p in range(3):
+        for k in range(2):
+            out.append(_Ep(f"a{p}{k}", "A", f"A path {p} text {k}", np.array([[p, 0.0], [p, 1.0 + p]])))
+    out += [_Ep(f"b{k}", "B", f"B text {k}", np.array([[0.0, 0.0], [2.0, 0.0]])) for k in range(2)]
+    out += [_Ep("c0", "C", "find the mug", np.array([[0.0, 0.0]]), 4),
+            _Ep("c1", "C", "find the mug on the table", np.array([[3.0, 0.0]]), 4),
+            _Ep("c2", "C", "find the lamp", np.array([[5.0, 0.0]]), 5)]
+    return out
+
+
+def test_shuffle_episodes_swaps_only_the_text():
+    eps = _episodes()
+    out, dropped = IS.shuffle_episodes(eps, seed=0)
+    assert dropped == ["b0", "b1"]
+    by_id = {e.episode_id: e for e in eps}
+    texts = {e.instruction: e for e in eps}
+    for e in out:
+        own = by_id[e.episode_id]
+        donor = texts[e.instruction]
+        assert donor.scene_id == own.scene_id and IS.path_key(donor) != IS.path_key(own)
+        assert np.array_equal(e.ref_viewpoints, own.ref_viewpoints) and e.target_object == own.target_object
+    assert sorted(e.instruction for e in out if e.scene_id == "A") == sorted(
+        e.instruction for e in eps if e.scene_id == "A")                                   # a permutation in A
+    # REVERIE: the two starts of target 4 never trade instructions (they name the same object)
+    c = {e.episode_id: e.instruction for e in out if e.scene_id == "C"}
+    assert c["c0"] == c["c1"] == "find the lamp" and c["c2"] in ("find the mug", "find the mug on the table")
+
+
+def test_parse_instructions():
+    assert IS.parse_instructions("true") == ["true"]
+    assert IS.parse_instructions("true,shuffled") == ["true", "shuffled"]
+    assert IS.parse_instructions(" shuffled , shuffled") == ["shuffled"]
+    for bad in ("", "false", "true,,shuffled", "Shuffled"):
+        with pytest.raises(UserError, match=r"--instructions .*expected true, shuffled or both comma-separated"):
+            IS.parse_instructions(bad)
+    assert IS.file_tag(IS.row_name("P3Nav", "shuffled")) == "P3Nav-shuffled"
+    assert IS.file_tag(IS.row_name("P3Nav", "true")) == "P3Nav" and IS.file_tag("random") == "random"
+
+
+# ------------------------------------------------------------------------------------ through evaluate()
+def _fake_rollout(truth: dict):
+    """run_batches stand-in: SR 1 exactly where the rollout was handed the episode's own instruction."""
+    def run(cfg, params, episodes, policy, spec, sizes, tokenize, tables, key, progress=None, **kw):
+        n = len(episodes)
+        sr = np.array([float(e.instruction == truth[e.episode_id]) for e in episodes])
+        z = np.zeros(n)
+        out = SimpleNamespace(metrics={"ne": 1.0 - sr, "osr": sr, "sr": sr, "spl": sr, "ndtw": sr, "sdtw": sr,
+                                       "path_length": z + 2.0},
+                              path_len=np.ones(n, int), path=np.zeros((n, 1, 3)), stopped=np.ones(n, bool),
+                              planning_steps=np.ones(n, int), actions=np.ones(n, int), pred_object=-np.ones(n, int),
+                              final_vp=np.zeros(n, int))
+        return [(episodes, out)]
+    return run
+
+
+def test_evaluate_gives_both_rows_and_the_note(monkeypatch):
+    from experiments import eval_data as D
+    eps = [D.HostEpisode(e.episode_id, "SynR2R-CE", e.scene_id, e.instruction, None, e.ref_viewpoints,
+                         e.ref_viewpoints, e.ref_viewpoints, 1.0, None, None, None, None, -1, None, None)
+           for e in _episodes()[:8]]
+    truth = {e.episode_id: e.instruction for e in eps}
+    monkeypatch.setattr(EV.R, "run_batches", _fake_rollout(truth))
+    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False), None, None)
+    res, recs = EV.evaluate(CFG, None, "val_unseen", ("r2r",), ("model", "random"), prepared=prep,
+                            instructions=("true", "shuffled"))
+    assert list(res) == ["P3Nav", "P3Nav, shuffled instructions", "random"]
+    true_m = res["P3Nav"]["SynR2R-CE"]["val_unseen"]
+    shuf_m = res["P3Nav, shuffled instructions"]["SynR2R-CE"]["val_unseen"]
+    assert true_m["sr"] == 1.0 and true_m["n"] == 8 and true_m["dropped"] == 0
+    assert shuf_m["sr"] == 0.0 and shuf_m["n"] == 6 and shuf_m["dropped"] == 2 and shuf_m["instructions"] == "shuffled"
+    assert res["random"]["SynR2R-CE"]["val_unseen"]["instructions"] == "true"              # baselines: one row
+    assert {r["instruction"] for r in recs[("P3Nav, shuffled instructions", "SynR2R-CE")]} <= set(truth.values())
+    md = TB.format_tables(res)
+    assert "| P3Nav, shuffled instructions | 1.00 | 0.00 | 0.00 [0.00, 0.00] |" in md
+    assert ("*P3Nav, shuffled instructions*: the same model with each episode's instruction replaced by the "
+            "instruction of another path in the same house") in md
+    assert "R2R-CE Validation Unseen 2 of 8." in md
+    assert "*P3Nav*" not in md and TB.shuffled_note({"P3Nav": res["P3Nav"]}) == ""
+
+
+def test_shuffled_stats_file_says_so(tmp_path):
+    recs = [{"episode_id": "1", "metrics": {"sr": 1.0, "ne": 0.5}}]
+    EV.write_vlnce_metrics(tmp_path, "val_unseen_SynR2R-CE_P3Nav-shuffled", recs,
+                           extra={"instructions": "shuffled", "dropped_episodes": 3})
+    stats = json.loads((tmp_path / "stats_val_unseen_SynR2R-CE_P3Nav-shuffled.json").read_text())
+    assert stats == {"success": 1.0, "distance_to_goal": 0.5, "episodes": 1, "instructions": "shuffled",
+                     "dropped_episodes": 3}
