@@ -114,6 +114,14 @@ class DataConfig:
     r2r_paths_val_seen: int = 3         # per train house, never a train path (either direction)
     r2r_paths_unseen: int = 16
     r2r_instructions_per_path: int = 3  # R2R: 3 instructions per path
+    # Goals per start viewpoint (the r2r_paths_* counts are paths, drawn in groups of this many goals sharing one
+    # start pose, so the dataset's size does not change with it). With 1 the start and the house pick the goal in
+    # training (a few paths per house), and a model fits the data without reading the instruction (issue 40: the
+    # shuffled-instruction SR was as high as the true one); with 2 every start leads to two goals and only the
+    # instruction tells them apart. 2 rather than more: the tiny houses (48 viewpoints) have room for 2 goals of
+    # 4-6 hops from most starts; a start with fewer usable goals keeps what it has (the manifest counts them).
+    # 1 is the earlier sampling draw for draw.
+    r2r_goals_per_start: int = 2
     r2r_min_hops: int = 4               # 5-7 viewpoints: genuine R2R-CE reference paths have 4-7, mostly 5-7
     r2r_max_hops: int = 6
     r2r_min_geodesic: float = 5.0
@@ -123,6 +131,7 @@ class DataConfig:
     rxr_paths_val_seen: int = 2
     rxr_paths_unseen: int = 10
     rxr_instructions_per_path: int = 2
+    rxr_goals_per_start: int = 2        # as r2r_goals_per_start
     rxr_min_length: float = 8.0
     rxr_max_length: float = 24.0
     rxr_min_detour: float = 1.2         # path length / geodesic start-goal distance

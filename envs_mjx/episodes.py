@@ -2,7 +2,9 @@
 
 Families (VLN-CE episode format, `episodes_io`):
 - SynR2R-CE: shortest viewpoint paths of `r2r_min_hops..r2r_max_hops` hops and `r2r_min_geodesic..
-  r2r_max_geodesic` metres, step-by-step instructions (`instructions.r2r_instruction`).
+  r2r_max_geodesic` metres, step-by-step instructions (`instructions.r2r_instruction`). Paths come in groups of
+  `r2r_goals_per_start` goals sharing one start pose (SynRxR-CE: `rxr_goals_per_start`), so the start and the
+  house do not give the goal away: only the instruction does.
 - SynRxR-CE: not-shortest paths, the shortest path to an intermediate viewpoint and from there to the
   goal (simple: no viewpoint twice; length / geodesic >= `rxr_min_detour`), descriptive instructions.
 - SynREVERIE (discrete): a target object named by room, class and support relation; success viewpoints =
@@ -279,9 +281,59 @@ def _pair_key(i: int, j: int) -> tuple[int, int]:
     return (min(i, j), max(i, j))
 
 
+def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, exclude: set) -> list[PathSample]:
+    """Up to n paths from `candidates`, an iterable of (start, goal, path()) in random order (path() -> viewpoint
+    list, or None when the candidate is not usable), in groups of k distinct goals per start that share one start
+    heading (data.r2r_goals_per_start): the same start pose leads to k goals and only the instruction tells them
+    apart. Unordered start-goal pairs in `exclude` are skipped and the chosen ones added to it.
+
+    Greedy, one pass: a candidate joins its start's pending group (its pair held, so no other start takes it);
+    a group is committed when it reaches k goals (or the paths still wanted), its heading drawn then, and its start
+    takes no further goals (k > 1: one start pose, one group). Pending groups left at the end (starts with fewer
+    than k usable goals: "where the house allows") are committed largest first, so the path count stays n where
+    the house has n pairs. k = 1 commits every candidate at once and closes no start, which is the earlier
+    sampling draw for draw (the same rng calls in the same order)."""
+    out: list[PathSample] = []
+    pending: dict[int, list[list[int]]] = {}
+    held: set = set()
+    closed: set = set()
+
+    def commit(start, paths):
+        paths = paths[:n - len(out)]
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        for path in paths:
+            exclude.add(_pair_key(path[0], path[-1]))
+            out.append(PathSample(path, yaw))
+        if k > 1:
+            closed.add(start)
+
+    for i, j, make in candidates:
+        if len(out) >= n:
+            break
+        key = _pair_key(i, j)
+        if key in exclude or key in held or i in closed:
+            continue
+        path = make()
+        if path is None:
+            continue
+        group = pending.setdefault(int(i), [])
+        group.append(path)
+        held.add(key)
+        if len(group) >= min(k, n - len(out)):
+            del pending[int(i)]
+            held -= {_pair_key(p[0], p[-1]) for p in group}
+            commit(int(i), group)
+    for start in sorted(pending, key=lambda s: -len(pending[s])):   # dicts keep first-seen order for ties
+        if len(out) >= n:
+            break
+        commit(start, pending[start])
+    return out
+
+
 def sample_r2r(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude: set) -> list[PathSample]:
-    """Up to n shortest paths with hop count and geodesic in the configured ranges; unordered start-goal pairs
-    in `exclude` are skipped and the chosen ones added to it."""
+    """Up to n shortest paths with hop count and geodesic in the configured ranges, `r2r_goals_per_start` goals
+    per start (`_grouped_by_start`); unordered start-goal pairs in `exclude` are skipped and the chosen ones added
+    to it."""
     g = ctx.navgraph
     m = g.vp_mask
     ok = (ctx.hops >= cfg.r2r_min_hops) & (ctx.hops <= cfg.r2r_max_hops) & m[:, None] & m[None]
@@ -289,21 +341,14 @@ def sample_r2r(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude
     ok &= (geo >= cfg.r2r_min_geodesic) & (geo <= cfg.r2r_max_geodesic)
     pairs = np.argwhere(ok)
     rng.shuffle(pairs)
-    out = []
-    for i, j in pairs:
-        if len(out) >= n:
-            break
-        key = _pair_key(i, j)
-        if key in exclude:
-            continue
-        exclude.add(key)
-        out.append(PathSample(extract_path(ctx.nxt, int(i), int(j)), float(rng.uniform(-math.pi, math.pi))))
-    return out
+    cands = ((int(i), int(j), lambda i=i, j=j: extract_path(ctx.nxt, int(i), int(j))) for i, j in pairs)
+    return _grouped_by_start(cands, int(getattr(cfg, "r2r_goals_per_start", 1)), n, rng, exclude)
 
 
 def sample_rxr(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude: set) -> list[PathSample]:
     """Up to n simple paths start -> intermediate -> goal (each leg shortest) with length in
-    [rxr_min_length, rxr_max_length], length / geodesic >= rxr_min_detour and at most rxr_max_hops hops."""
+    [rxr_min_length, rxr_max_length], length / geodesic >= rxr_min_detour and at most rxr_max_hops hops,
+    `rxr_goals_per_start` goals per start (`_grouped_by_start`)."""
     g = ctx.navgraph
     valid = np.nonzero(g.vp_mask)[0]
     D, H = ctx.graph_dist, ctx.hops
@@ -317,20 +362,13 @@ def sample_rxr(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude
           & (length >= cfg.rxr_min_detour * geo) & (H[s, mid] + H[mid, e] <= cfg.rxr_max_hops) & (H[s, mid] > 0))
     idx = np.nonzero(ok)[0]
     rng.shuffle(idx)
-    out = []
-    for k in idx:
-        if len(out) >= n:
-            break
-        i, j, c = int(s[k]), int(e[k]), int(mid[k])
-        key = _pair_key(i, j)
-        if key in exclude:
-            continue
+
+    def make(i, c, j):
         path = extract_path(ctx.nxt, i, c) + extract_path(ctx.nxt, c, j)[1:]
-        if len(set(path)) != len(path):
-            continue
-        exclude.add(key)
-        out.append(PathSample(path, float(rng.uniform(-math.pi, math.pi))))
-    return out
+        return path if len(set(path)) == len(path) else None
+
+    cands = ((int(s[q]), int(e[q]), lambda q=q: make(int(s[q]), int(mid[q]), int(e[q]))) for q in idx)
+    return _grouped_by_start(cands, int(getattr(cfg, "rxr_goals_per_start", 1)), n, rng, exclude)
 
 
 def _reverie_candidates(ctx: HouseContext, cfg) -> list[tuple[int, int | None, list[int], list[int]]]:

@@ -318,9 +318,22 @@ def assemble_episodes(cfg: Config, work: Path, partition: dict[str, list[int]]) 
     return stats
 
 
+def shared_starts(eps) -> tuple[int, int]:
+    """(episodes whose start viewpoint is the start of another goal's episode in the same house, distinct starts):
+    data.r2r_goals_per_start at work. A start is (house, start position to the millimetre), a goal the first
+    goal position; the instructions of one path share their start and goal, so they count only with a second
+    goal."""
+    goals: dict = {}
+    key = lambda ep: (ep.scene_id, tuple(round(float(v), 3) for v in ep.start_position))
+    for ep in eps:
+        goals.setdefault(key(ep), set()).add(tuple(round(float(v), 3) for v in ep.goals[0]["position"]))
+    return sum(len(goals[key(ep)]) > 1 for ep in eps), len(goals)
+
+
 def _split_stats(eps, role_houses: int) -> dict:
     if not eps:
         return {"houses": role_houses, "episodes": 0}
+    shared, starts = shared_starts(eps)
     geo = np.array([e.geodesic_distance for e in eps])
     length = np.array([e.extra["info"]["path_length"] for e in eps])
     words = np.array([I.word_count(e.instruction_text) for e in eps])
@@ -330,6 +343,7 @@ def _split_stats(eps, role_houses: int) -> dict:
             "geodesic_p90": float(np.percentile(geo, 90)), "words_mean": float(words.mean()),
             "words_p10": float(np.percentile(words, 10)), "words_p90": float(np.percentile(words, 90)),
             "viewpoints_min": int(nvp.min()), "viewpoints_max": int(nvp.max()),
+            "starts": starts, "shared_start_episodes": shared,
             "viewpoints_hist": {int(k): int(v) for k, v in zip(*np.unique(nvp, return_counts=True))}}
 
 
@@ -415,6 +429,12 @@ def summary_table(manifest: dict) -> str:
                     f"({g['geodesic_p10']}, {g['geodesic_p90']}) m, words {r['words_mean']:.1f} vs "
                     f"{g['words_mean']}, reference viewpoints {r['viewpoints_min']}-{r['viewpoints_max']} vs "
                     f"{g['ref_path_viewpoints']}")
+    shared = [f"{fam} {st['splits']['train']['shared_start_episodes']} of {st['splits']['train']['episodes']} "
+              f"({st['splits']['train']['starts']} starts)" for fam, st in manifest["stats"].items()
+              if fam != "SynREVERIE" and "shared_start_episodes" in st["splits"].get("train", {})]
+    if shared:
+        rows.append("training episodes sharing their start with another goal (only the instruction tells them "
+                    "apart): " + ", ".join(shared))
     ph = ", ".join(f"{k} {v:.0f} s" for k, v in manifest.get("phase_seconds", {}).items())
     cp = ", ".join(f"{k} {v:.0f} s" for k, v in manifest.get("phase_cpu_seconds", {}).items())
     rows.append(f"map texts {manifest['map_texts']} unique; build {manifest['build_seconds']:.0f} s wall ({ph}); "

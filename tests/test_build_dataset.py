@@ -66,7 +66,8 @@ def test_files_read_back_and_splits_are_disjoint(built):
             pairs[split] = {(e.scene_id, *sorted(map(tuple, (e.reference_path[0], e.reference_path[-1])))) for e in eps}
             for e in eps:
                 words = [vocab["itos"][t] for t in e.instruction_tokens if t != eio.PAD_INDEX]
-                assert words == eio.split_words(e.instruction_text)
+                # VLN-CE's instruction_tokens keep the first VLNCE_TOKEN_LEN words (long RxR descriptions are cut)
+                assert words == eio.split_words(e.instruction_text)[:eio.VLNCE_TOKEN_LEN]
                 sx, sy, _ = eio.habitat_to_world(e.start_position)
                 np.testing.assert_allclose(eio.habitat_to_world(gt[str(e.episode_id)]["locations"][0])[:2], (sx, sy),
                                            atol=1e-5)
@@ -146,3 +147,29 @@ def test_reverie_arrays_and_pictures(built):
         assert img is not None and img.shape[0] > 200 and img.shape[1] >= 560
         assert m["examples"][fam]["instruction"]
     assert json.loads((built / ds.MANIFEST).read_text())["config_hash"] == bd.config_hash(CFG)
+
+
+def test_goals_per_start_and_the_shared_start_count(built):
+    """The R2R and RxR splits have CFG.data.*_goals_per_start goals per start (at most; R2R train: every start
+    but where a house ran out), and the manifest's count of episodes sharing their start with another goal equals
+    one made here from the episode files' raw JSON."""
+    import gzip
+    m = ds.load_manifest(built)
+    k = {"SynR2R-CE": CFG.data.r2r_goals_per_start, "SynRxR-CE": CFG.data.rxr_goals_per_start}
+    assert k["SynR2R-CE"] >= 2
+    for fam in k:
+        for split in E.SPLITS:
+            path = ds.episode_paths(built, fam, split)[0]
+            with gzip.open(path, "rt") as f:
+                raw = json.load(f)["episodes"]
+            goals = {}
+            for e in raw:
+                goals.setdefault((e["scene_id"], tuple(np.round(e["start_position"], 3))), set()).add(
+                    tuple(np.round(e["goals"][0]["position"], 3)))
+            sizes = [len(g) for g in goals.values()]
+            shared = sum(len(goals[(e["scene_id"], tuple(np.round(e["start_position"], 3)))]) > 1 for e in raw)
+            st = m["stats"][fam]["splits"][split]
+            assert (st["shared_start_episodes"], st["starts"]) == (shared, len(goals)), (fam, split)
+            assert max(sizes) <= k[fam]
+            if fam == "SynR2R-CE" and split == "train":
+                assert sizes.count(k[fam]) >= len(sizes) - 1 and shared >= len(raw) // 2

@@ -252,3 +252,105 @@ def test_make_episode_round_trip(ctxs, tmp_path):
     np.testing.assert_allclose(replay, locs, atol=1e-5)
     assert gtb["actions"][-1] == eio.ACTION_STOP and gtb["forward_steps"] == len(locs) - 1
     assert np.linalg.norm(locs[-1] - xy[-1]) <= 0.2
+
+
+# ----------------------------------------------------------------------------------- goals per start
+def _earlier_r2r(ctx, cfg, rng, n, exclude):
+    """sample_r2r before data.r2r_goals_per_start, verbatim: the reference for k = 1."""
+    g = ctx.navgraph
+    m = g.vp_mask
+    ok = (ctx.hops >= cfg.r2r_min_hops) & (ctx.hops <= cfg.r2r_max_hops) & m[:, None] & m[None]
+    geo = g.vp_geodesic
+    ok &= (geo >= cfg.r2r_min_geodesic) & (geo <= cfg.r2r_max_geodesic)
+    pairs = np.argwhere(ok)
+    rng.shuffle(pairs)
+    out = []
+    for i, j in pairs:
+        if len(out) >= n:
+            break
+        key = (min(i, j), max(i, j))
+        if key in exclude:
+            continue
+        exclude.add(key)
+        out.append(E.PathSample(E.extract_path(ctx.nxt, int(i), int(j)), float(rng.uniform(-math.pi, math.pi))))
+    return out
+
+
+def _earlier_rxr(ctx, cfg, rng, n, exclude):
+    """sample_rxr before data.rxr_goals_per_start, verbatim."""
+    g = ctx.navgraph
+    valid = np.nonzero(g.vp_mask)[0]
+    D, H = ctx.graph_dist, ctx.hops
+    s, mid, e = np.meshgrid(valid, valid, valid, indexing="ij")
+    s, mid, e = s.ravel(), mid.ravel(), e.ravel()
+    keep = (s != mid) & (mid != e) & (s != e)
+    s, mid, e = s[keep], mid[keep], e[keep]
+    length = D[s, mid] + D[mid, e]
+    geo = g.vp_geodesic[s, e]
+    ok = (np.isfinite(length) & (length >= cfg.rxr_min_length) & (length <= cfg.rxr_max_length)
+          & (length >= cfg.rxr_min_detour * geo) & (H[s, mid] + H[mid, e] <= cfg.rxr_max_hops) & (H[s, mid] > 0))
+    idx = np.nonzero(ok)[0]
+    rng.shuffle(idx)
+    out = []
+    for k in idx:
+        if len(out) >= n:
+            break
+        i, j, c = int(s[k]), int(e[k]), int(mid[k])
+        key = (min(i, j), max(i, j))
+        if key in exclude:
+            continue
+        path = E.extract_path(ctx.nxt, i, c) + E.extract_path(ctx.nxt, c, j)[1:]
+        if len(set(path)) != len(path):
+            continue
+        exclude.add(key)
+        out.append(E.PathSample(path, float(rng.uniform(-math.pi, math.pi))))
+    return out
+
+
+def test_one_goal_per_start_is_the_earlier_sampling(ctxs):
+    d = dataclasses.replace(CFG.data, r2r_goals_per_start=1, rxr_goals_per_start=1)
+    for ctx in ctxs:
+        for new, old, n in ((E.sample_r2r, _earlier_r2r, 6), (E.sample_rxr, _earlier_rxr, 4)):
+            ex_a, ex_b = {(0, 5)}, {(0, 5)}
+            a = new(ctx, d, np.random.default_rng([7, ctx.seed]), n, ex_a)
+            b = old(ctx, d, np.random.default_rng([7, ctx.seed]), n, ex_b)
+            assert [(p.path, p.start_yaw) for p in a] == [(p.path, p.start_yaw) for p in b] and ex_a == ex_b
+
+
+def _r2r_ok(ctx, d):
+    m = ctx.navgraph.vp_mask
+    geo = ctx.navgraph.vp_geodesic
+    return ((ctx.hops >= d.r2r_min_hops) & (ctx.hops <= d.r2r_max_hops) & m[:, None] & m[None]
+            & (geo >= d.r2r_min_geodesic) & (geo <= d.r2r_max_geodesic))
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_goals_per_start(ctxs, k):
+    """k distinct goals per start, one start heading per start, every unordered pair once; a start with fewer
+    goals had no other usable goal (checked where the sampler could take every pair: n unbounded)."""
+    d = dataclasses.replace(CFG.data, r2r_goals_per_start=k, rxr_goals_per_start=k)
+    full = 0
+    for ctx in ctxs:
+        for fn, n in ((E.sample_r2r, 6), (E.sample_rxr, 4), (E.sample_r2r, 10 ** 6)):
+            before = {(0, 5)}
+            excl = set(before)
+            out = fn(ctx, d, np.random.default_rng([1, ctx.seed]), n, excl)
+            assert len(out) <= n
+            pairs = [(min(p.path[0], p.path[-1]), max(p.path[0], p.path[-1])) for p in out]
+            assert len(set(pairs)) == len(pairs) and before.isdisjoint(pairs) and excl == before | set(pairs)
+            groups = {}
+            for p in out:
+                groups.setdefault(p.path[0], []).append(p)
+            for start, g in groups.items():
+                goals = [p.path[-1] for p in g]
+                assert len(set(goals)) == len(goals) <= k and len({p.start_yaw for p in g}) == 1
+                full += len(goals) == k
+            if n == 10 ** 6:           # every pair was open to the sampler: short groups are the house's limit
+                ok = _r2r_ok(ctx, d)
+                used = {s: {(min(s, p.path[-1]), max(s, p.path[-1])) for p in g} for s, g in groups.items()}
+                for s, g in groups.items():
+                    if len(g) < k:
+                        others = set().union(*(u for t, u in used.items() if t != s))
+                        free = {j for j in np.nonzero(ok[s])[0] if (min(s, j), max(s, j)) not in others | before}
+                        assert free == {p.path[-1] for p in g}
+    assert full >= 3 * len(ctxs)

@@ -61,6 +61,7 @@ RULES: dict[str, _Rule] = {
     "data.r2r_paths_train": _at_least(1), "data.r2r_paths_val_seen": _at_least(1),
     "data.r2r_paths_unseen": _at_least(1),
     "data.r2r_instructions_per_path": _at_least(1), "data.rxr_paths_train": _at_least(1),
+    "data.r2r_goals_per_start": _at_least(1), "data.rxr_goals_per_start": _at_least(1),
     "data.rxr_paths_val_seen": _at_least(1), "data.rxr_paths_unseen": _at_least(1),
     "data.rxr_instructions_per_path": _at_least(1), "data.reverie_targets_train": _at_least(1),
     "data.reverie_targets_val_seen": _at_least(1), "data.reverie_targets_unseen": _at_least(1),
