@@ -45,13 +45,14 @@ __all__ = ["TargetSpec", "target_spec", "house_semantic_raster", "room_raster", 
            "build_pose_grid", "HouseTables",
            "house_tables", "stack_tables", "heading_index", "map_latent_at", "object_targets",
            "segment_free", "waypoint_targets", "open_space_mask", "heatmap_target", "pose_targets",
-           "batch_targets", "EMPTY", "HEATMAP_PEAK"]
+           "batch_targets", "jitter_poses", "JITTER_TRIES", "EMPTY", "HEATMAP_PEAK"]
 
 EMPTY = 255                # raster / crop value of a cell without any point
 HEATMAP_PEAK = 10.0        # BridgeGap scales the normalised waypoint target by 10 (as p3nav_jax.target_encoding)
 _PROJ_SEED = 0x5E3A       # seed of the fixed semantic_map projection
 _START_SKIP = 0.2          # metres around the agent ignored by straight-line tests (it may touch the inflated margin)
 _OBJECT_CLASS_INDEX = {c: i for i, c in enumerate(OBJECT_CLASSES)}
+JITTER_TRIES = 8           # candidate positions per pose of `jitter_poses`
 
 
 class TargetSpec(NamedTuple):
@@ -551,3 +552,35 @@ def pose_targets(t: HouseTables, h, pose, spec: TargetSpec) -> dict:
 def batch_targets(t: HouseTables, houses, poses, spec: TargetSpec) -> dict:
     """pose_targets over a batch: houses (B,) int, poses (B, 3) -> dict of (B, ...) arrays."""
     return jax.vmap(lambda h, p: pose_targets(t, h, p, spec))(jnp.asarray(houses), jnp.asarray(poses))
+
+
+def jitter_poses(t: HouseTables, houses, poses, key, spec: TargetSpec, radius: float, heading: float):
+    """Poses moved off their positions: houses (N,) int, poses (N, 3) world (x, y, yaw), radius metres, heading
+    radians -> (N, 3). Jittable.
+
+    Position: the first of JITTER_TRIES offsets drawn uniformly over the disc of `radius` whose end lies on a free
+    cell of the house's inflated occupancy grid (the grid `envs_mjx.navgraph` inflates by the agent radius, so the
+    agent's centre may stand there: never inside furniture or walls) and is reached from the pose in a straight
+    line over free cells (`segment_free`: not through a wall into the next room); no offset where none is. Yaw:
+    plus uniform in [-heading, heading], wrapped to [-pi, pi). Radius and heading 0 draw nothing and return the
+    poses as they are."""
+    poses = jnp.asarray(poses, jnp.float32)
+    if radius <= 0 and heading <= 0:
+        return poses
+    if radius <= 0:
+        radius = 0.0
+    n = poses.shape[0]
+    k_r, k_a, k_h = jax.random.split(key, 3)
+    r = radius * jnp.sqrt(jax.random.uniform(k_r, (n, JITTER_TRIES)))          # uniform over the disc
+    a = jax.random.uniform(k_a, (n, JITTER_TRIES), minval=-math.pi, maxval=math.pi)
+    cand = poses[:, None, :2] + jnp.stack([r * jnp.cos(a), r * jnp.sin(a)], -1)  # (N, tries, 2)
+    one = lambda h, p, c: (~_occupied(t, h, c, spec)) & segment_free(t, h, p[:2], c, spec, max(radius, 1e-3))
+    ok = jax.vmap(one)(jnp.asarray(houses), poses, cand)                       # (N, tries)
+    first = jnp.argmax(ok, -1)
+    pick = jnp.take_along_axis(cand, first[:, None, None], 1)[:, 0]
+    xy = jnp.where(ok.any(-1)[:, None], pick, poses[:, :2])
+    yaw = poses[:, 2]
+    if heading > 0:
+        yaw = yaw + jax.random.uniform(k_h, (n,), minval=-heading, maxval=heading)
+        yaw = jnp.mod(yaw + math.pi, 2 * math.pi) - math.pi
+    return jnp.concatenate([xy, yaw[:, None]], -1)

@@ -54,7 +54,7 @@ import numpy as np
 from envs_mjx import agent_env
 from envs_mjx.env import NavEnv, make_env
 from envs_mjx.expert import expert_node
-from envs_mjx.targets import batch_targets, target_spec
+from envs_mjx.targets import batch_targets, jitter_poses, target_spec
 from p3nav_jax import model as model_lib
 from p3nav_jax import text as text_lib
 from p3nav_jax.config import OptimConfig
@@ -71,8 +71,8 @@ from .pose_packing import pack_indices, pack_size, packed_states
 from .train_data import TrainData, episode_batch
 
 __all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "compiled_steps", "program_config",
-           "pretrain_optim", "finetune_optim", "ground_truth_poses", "og_target", "per_example_intermediate",
-           "sample_indices", "PRETRAIN_LAYOUTS", "PathSums", "planner_features"]
+           "pretrain_optim", "finetune_optim", "ground_truth_poses", "training_poses", "og_target",
+           "per_example_intermediate", "sample_indices", "PRETRAIN_LAYOUTS", "PathSums", "planner_features"]
 
 TASKS = ("mlm", "sap", "og", "none")
 PRETRAIN_LAYOUTS = ("packed", "scan")
@@ -145,6 +145,25 @@ def ground_truth_poses(ref_path, ref_mask, start, steps: int):
     yaw = jnp.where(idx == 0, start[None, :, 2], jnp.arctan2(d[..., 1], d[..., 0]))
     xy = jnp.where((idx == 0)[..., None], start[None, :, :2], xy)
     return jnp.concatenate([xy, yaw[..., None]], -1), t[:, None] < n[None]
+
+
+def training_poses(ref_path, ref_mask, start, steps: int, max_steps: int, tables, house, spec, key, radius: float,
+                   heading: float):
+    """The pretraining poses of a mini-batch -> (poses (steps, B, 3), valid (steps, B)): `ground_truth_poses`, each
+    valid pose moved off the path by `targets.jitter_poses` (radius metres, heading radians; both 0: the path
+    poses exactly, no key drawn). The jitter is drawn for all max_steps (train.pretrain_max_steps) rows and the
+    first `steps` kept, and a padding step repeats its episode's last valid (moved) pose, so the scan layout
+    (steps = max_steps) and the packed one (steps = min(max_steps, Lp)) see the same poses. house (B,) int."""
+    if radius <= 0 and heading <= 0:
+        return ground_truth_poses(ref_path, ref_mask, start, steps)        # the program of the earlier code
+    poses, valid = ground_truth_poses(ref_path, ref_mask, start, max_steps)
+    t, b = valid.shape
+    moved = jitter_poses(tables, jnp.broadcast_to(house[None], (t, b)).reshape(-1), poses.reshape(-1, 3), key, spec,
+                         radius, heading).reshape(t, b, 3)
+    last = jnp.maximum(valid.sum(0) - 1, 0)                                            # (B,)
+    row = jnp.minimum(jnp.arange(t)[:, None], last[None])
+    poses = jnp.take_along_axis(moved, row[..., None], 0)
+    return poses[:steps], valid[:steps]
 
 
 def og_target(obj_world, obj_logits, target_xy, target_cls):
@@ -251,14 +270,21 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         n_t = ok.astype(jnp.float32).sum()
         return {kk: sap_sum[kk] + sap[kk] * n_t for kk in sap_sum}, sap_n + n_t
 
+    jit_m, jit_rad = float(tcfg.pose_jitter_m), float(np.deg2rad(tcfg.heading_jitter_deg))
+
+    def path_poses(extras, episode, tables, steps, k_reset):
+        """`training_poses` of the mini-batch; the jitter's key is folded from the reset key (a new draw from
+        the loss's key split would change the draws of every existing config)."""
+        return training_poses(extras.ref_path, extras.ref_mask, episode.start_pose, steps, tcfg.pretrain_max_steps,
+                              tables, extras.house, spec, jax.random.fold_in(k_reset, 0x717), jit_m, jit_rad)
+
     def scan_layout(params, episode, extras, tables, text, k_reset, k_loop, pick, last):
         """Render, perceive and plan inside one scan over all pretrain_max_steps steps (every slot, padding
         included)."""
         b = extras.tokens.shape[0]
         state = jax.vmap(env.reset)(jax.random.split(k_reset, b), episode)
         agent = model_lib.init_agent_state(mcfg, b)
-        poses, valid = ground_truth_poses(extras.ref_path, extras.ref_mask, episode.start_pose,
-                                          tcfg.pretrain_max_steps)
+        poses, valid = path_poses(extras, episode, tables, tcfg.pretrain_max_steps, k_reset)
         zero_inter = {k: jnp.zeros(()) for k in INTERMEDIATE_TERMS}
         carry0 = (state, agent, jnp.zeros((b, mcfg.bev_size ** 2, mcfg.d_model)),
                   jnp.zeros((b, mcfg.num_object_queries)), jnp.zeros((b, mcfg.num_object_queries, 2)),
@@ -298,7 +324,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         the perception trunk and the OG head draw their masks from other keys)."""
         b, lp = extras.ref_mask.shape
         steps = min(tcfg.pretrain_max_steps, lp)
-        poses, valid = ground_truth_poses(extras.ref_path, extras.ref_mask, episode.start_pose, steps)
+        poses, valid = path_poses(extras, episode, tables, steps, k_reset)
         pk = pack_indices(valid, pack_size(b, tcfg.pretrain_max_steps, lp))
         state = packed_states(env, episode, pk.episode, poses.reshape(-1, 3)[pk.src], k_reset)
         house = extras.house[pk.episode]

@@ -24,6 +24,13 @@ class TrainConfig:
     pretrain_batch: int = 12
     perception_iters: int = 5_000        # stage 1: only backbone + BEV encoder + object and map decoders learn
     pretrain_max_steps: int = 15         # poses rendered along each ground-truth path (longer paths are cut)
+    # Poses off the reference path: each pretraining pose moved by up to pose_jitter_m metres (uniform over the
+    # disc, onto a free cell of the inflated occupancy grid reachable from the path pose in a straight line; the
+    # path pose itself where none of JITTER_TRIES draws is) and turned by up to heading_jitter_deg, so the waypoint
+    # head and the planner see the poses an agent meets when it walks rather than the viewpoints alone. The
+    # targets and the expert's SAP labels are those of the moved pose. 0 and 0: the path poses exactly.
+    pose_jitter_m: float = 0.0
+    heading_jitter_deg: float = 0.0
     max_text_len: int = 0                # WordPiece tokens per instruction; 0: the split's longest (rounded up to a
                                          # multiple of 8, at most model.text_max_positions), as the evaluation does
     # auxiliary-task sampling weights (one task per mini-batch; OG only for SynREVERIE) and loss weights
