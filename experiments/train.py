@@ -55,7 +55,7 @@ from . import parallel
 from .configs import ConfigError, add_config_arguments, get_config, to_dict
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
-__all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key"]
+__all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key", "table_legend"]
 
 # config fields that must match for --resume (the rest, e.g. logging or iteration counts, may change)
 RESUME_COMPARE = ("seed", "model", "optim", "env", "data", "train.family", "train.pretrain_batch",
@@ -167,16 +167,65 @@ def _eval_policies(cfg) -> tuple[str, ...]:
     return ("model",) + tuple(cfg.eval.train_baselines)
 
 
-def _evaluate(cfg, params, out: Path, log, prepared=None) -> str:
-    """The metric table of the trained family, written to out/eval.md (`prepared`: the split as `_warm_up_eval`
-    prepared it, so it is not loaded twice)."""
+def _eval_instructions(cfg) -> tuple[str, ...]:
+    """eval.train_instructions, checked: a non-empty subset of instruction_shuffle.MODES holding 'true' (the
+    pictures and the model row read the true instructions)."""
+    from .instruction_shuffle import MODES
+    modes = tuple(cfg.eval.train_instructions)
+    if "true" not in modes or any(m not in MODES for m in modes) or len(set(modes)) != len(modes):
+        raise ConfigError(f"eval.train_instructions: {list(modes)}: expected 'true' and optionally 'shuffled' "
+                          f"(distinct), e.g. true,shuffled")
+    return modes
+
+
+def _row_legend(cfg, policy: str, mode: str) -> str:
+    """What one row of the end-of-run table is, in words (experiments.eval_policies, instruction_shuffle)."""
+    e = cfg.eval
+    if mode == "shuffled":
+        return ("the same model, each episode's instruction replaced by one of another path of the same house (the "
+                "note above): a model that follows the instruction loses SR here, a language-blind walking prior "
+                "keeps it")
+    return {"model": "the trained model, argmax over its planner's choices, reading the episode's own instruction",
+            "random": f"random waypoints (heading uniform, {e.random_min_distance:g} to {e.random_max_distance:g} m "
+                      f"away; STOP with probability {e.random_stop_prob:g} per planning step), a lower bound",
+            "forward": "FORWARD until blocked, then STOP",
+            "expert": "an oracle with privileged geodesics: it walks the shortest viewpoint path to the goal on the "
+                      "navigation graph and stops there, an upper bound (about 100 %: a check of the pipeline)"
+            }.get(policy, policy)
+
+
+def table_legend(cfg, policies, modes, iterations: dict | None = None, platform: str | None = None) -> str:
+    """The lines under the end-of-run table saying what the run was and what its rows are. iterations: the
+    iterations each phase ran ({'pretrain': n, 'finetune': n}; default the config's); platform: the device kind
+    (default jax's)."""
+    from .instruction_shuffle import row_name
+    platform = platform or jax.devices()[0].platform
+    it = iterations or {}
+    P, F = it.get("pretrain", cfg.train.pretrain_iters), it.get("finetune", cfg.train.finetune_iters)
+    kind = "A short CPU run" if platform == "cpu" else f"A {platform.upper()} run"
+    lines = [f"**What this is.** {kind} of the `{cfg.name}` preset: {P} pretraining iterations at batch "
+             f"{cfg.train.pretrain_batch}, {F} fine-tuning iterations at batch {cfg.train.finetune_batch}, "
+             f"evaluated on {cfg.train.family} {cfg.eval.split} (env.mode={cfg.env.mode})"
+             + (", far from the paper's training." if platform == "cpu" else ".") + " Rows:"]
+    for p in policies:
+        for m in (modes if p == "model" else ("true",)):
+            lines.append(f"- *{row_name(_ROW_NAMES.get(p, p), m)}*: {_row_legend(cfg, p, m)}.")
+    return "\n".join(lines)
+
+
+def _evaluate(cfg, params, out: Path, log, prepared=None, iterations: dict | None = None) -> str:
+    """The metric table of the trained family (the model with its true and, by default, shuffled instructions
+    beside eval.train_baselines, all through one compiled program) and what its rows are, written to out/eval.md
+    (`prepared`: the split as `_warm_up_eval` prepared it, so it is not loaded twice; iterations: as
+    `table_legend`)."""
     from .evaluate import evaluate, format_tables, prepare
     record = cfg.eval.pictures > 0
+    policies, modes = _eval_policies(cfg), _eval_instructions(cfg)
     prep = prepared or prepare(cfg, cfg.eval.split, record=record)      # shared with the pictures
     results, records = evaluate(cfg, params, cfg.eval.split, families=(cfg.train.family,),
-                                policies=_eval_policies(cfg), record=record, progress=False,
-                                name_of=lambda p: _ROW_NAMES.get(p, p), prepared=prep)
-    md = format_tables(results)
+                                policies=policies, record=record, progress=False,
+                                name_of=lambda p: _ROW_NAMES.get(p, p), prepared=prep, instructions=modes)
+    md = format_tables(results) + "\n\n" + table_legend(cfg, policies, modes, iterations)
     (out / "eval.md").write_text(md)
     log(md)
     if record:
@@ -256,6 +305,7 @@ def check_run_inputs(cfg, out: Path, resume: bool, evaluate: bool, log=print) ->
     from .compile_timing import parse_xla_options
     from .user_errors import check_output_dir
     _eval_policies(cfg)                 # a bad baseline name fails now, not after training
+    _eval_instructions(cfg)
     try:
         parse_xla_options(cfg.train.xla_options)
     except ValueError as e:
@@ -494,10 +544,14 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
         t0 = time.perf_counter()
         # said before it starts: on a GPU a continuous-mode evaluation takes minutes, and a run cut in it
         # should show that it got there (eval.log_steps adds a line per planning step)
-        log(f"evaluating {cfg.train.family} {cfg.eval.split} ({', '.join(_eval_policies(cfg))}; program "
+        rows = [p if p != "model" else "model (" + ", ".join(_eval_instructions(cfg)) + " instructions)"
+                for p in _eval_policies(cfg)]
+        log(f"evaluating {cfg.train.family} {cfg.eval.split} ({', '.join(rows)}; program "
             + (f"prepared and compiled during training in {warmed[0]:.0f} s)" if warmed else "compiles now)"))
         params = jax.device_get(parallel.host_local(state["params"]))
-        _evaluate(cfg, params, out, log, prepared=None if warmed is None else warmed[1])
+        ran = {ph: timings[ph]["iterations"] for ph in ("pretrain", "finetune") if ph in timings}
+        ran = ran if latest is None else None     # a resumed run did not see every iteration: the config's counts
+        _evaluate(cfg, params, out, log, prepared=None if warmed is None else warmed[1], iterations=ran)
         timings["eval_s"] = time.perf_counter() - t0
         log(f"evaluation took {timings['eval_s']:.0f} s")
         _write_json(out / "summary.json", {**summary, "timings": timings})

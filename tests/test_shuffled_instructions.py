@@ -164,3 +164,37 @@ def test_shuffled_stats_file_says_so(tmp_path):
     stats = json.loads((tmp_path / "stats_val_unseen_SynR2R-CE_P3Nav-shuffled.json").read_text())
     assert stats == {"success": 1.0, "distance_to_goal": 0.5, "episodes": 1, "instructions": "shuffled",
                      "dropped_episodes": 3}
+
+
+def test_trainer_table_has_the_shuffled_row_and_says_what_the_rows_are(monkeypatch, tmp_path):
+    """`make train`'s end-of-run table (experiments.train._evaluate): the model with its true and its shuffled
+    instructions beside the baselines (eval.train_instructions, default true,shuffled), and lines saying what the
+    run and each row are; a bad eval.train_instructions is a config error."""
+    from experiments import eval_data as D
+    from experiments import train as T
+    from experiments.configs import ConfigError, apply_overrides
+    eps = [D.HostEpisode(e.episode_id, "SynR2R-CE", e.scene_id, e.instruction, None, e.ref_viewpoints,
+                         e.ref_viewpoints, e.ref_viewpoints, 1.0, None, None, None, None, -1, None, None)
+           for e in _episodes()[:8]]
+    monkeypatch.setattr(EV.R, "run_batches", _fake_rollout({e.episode_id: e.instruction for e in eps}))
+    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False), None, None)
+    assert CFG.eval.train_instructions == ("true", "shuffled") and CFG.eval.pictures == 0
+    md = T._evaluate(CFG, None, tmp_path, log=lambda s: None, prepared=prep,
+                     iterations={"pretrain": 24, "finetune": 12})
+    assert (tmp_path / "eval.md").read_text() == md
+    rows = [ln.split(" | ")[0][2:] for ln in md.splitlines() if ln.startswith("| ") and "Methods" not in ln]
+    assert rows == ["P3Nav", "P3Nav, shuffled instructions", "Random waypoints", "Expert (geodesic oracle)"]
+    legend = md[md.index("**What this is.**"):]
+    assert legend.startswith("**What this is.** A short CPU run of the `tiny` preset: 24 pretraining iterations at "
+                             f"batch {CFG.train.pretrain_batch}, 12 fine-tuning iterations")
+    assert "- *P3Nav, shuffled instructions*: the same model, each episode's instruction replaced by one of " \
+           "another path of the same house" in legend
+    assert "- *Random waypoints*: random waypoints" in legend
+    assert "- *Expert (geodesic oracle)*: an oracle with privileged geodesics" in legend
+    one = T._evaluate(apply_overrides(CFG, ["eval.train_instructions=true", "eval.train_baselines=random"]), None,
+                      tmp_path, log=lambda s: None, prepared=prep)
+    assert "shuffled" not in one and "Expert" not in one and "- *P3Nav*: the trained model" in one
+    assert "A GPU run" in T.table_legend(CFG, ("model",), ("true",), platform="gpu")
+    for bad in ("shuffled", "true,true", "true,mixed"):
+        with pytest.raises(ConfigError, match="eval.train_instructions"):
+            T._eval_instructions(apply_overrides(CFG, [f"eval.train_instructions={bad}"]))

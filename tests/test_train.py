@@ -384,6 +384,8 @@ def test_cli_config_errors_exit_2_without_touching_disk(tmp_path, capsys):
     assert "unknown config key 'train.no_such_key'" in capsys.readouterr().err
     assert main(["--config", "tiny", "--set", "eval.train_baselines=random,oracle", "--out", str(out)]) == 2
     assert "eval.train_baselines: ['oracle']" in capsys.readouterr().err
+    assert main(["--config", "tiny", "--set", "eval.train_instructions=shuffled", "--out", str(out)]) == 2
+    assert "eval.train_instructions: ['shuffled']" in capsys.readouterr().err
     assert main(["--config", "no_such_preset", "--out", str(out)]) == 2
     assert main(["--config", "tiny", "--set", "train.xla_options=level0", "--out", str(out)]) == 2
     assert "train.xla_options: expected comma-separated KEY=VALUE" in capsys.readouterr().err
