@@ -88,17 +88,24 @@ class Policies:
     # --------------------------------------------------------------------------------------------- model
     def model(self, params, ps: PolicyState, st: State, batch: EvalBatch, tables, keys, t, discrete):
         obs = agent_env.observation(self.env, st, self.cfg, tables, batch.house)
-        agent, out = M.agent_step(params, ps.agent, obs, ps.text, self.cfg.model)
+        # the pictures' program also returns the planner's attention over the instruction (numerics unchanged)
+        agent, out = M.agent_step(params, ps.agent, obs, ps.text, self.cfg.model, text_attn=self.spec.record)
         hops, mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, self.spec.max_hops)
         pred = ground_objects(out.obj_world, out.og_logits, batch, self.spec.grounding_radius)
         act = Action(stop=out.stop, hops=hops, hop_mask=mask, pred_object=pred)
-        return ps._replace(agent=agent), act, self._model_record(obs, out, agent) if self.spec.record else {}
+        return ps._replace(agent=agent), act, self._model_record(obs, out, agent, batch) if self.spec.record else {}
 
     @staticmethod
-    def _model_record(obs, out: M.StepOutput, agent: M.AgentState) -> dict:
+    def _model_record(obs, out: M.StepOutput, agent: M.AgentState, batch: EvalBatch) -> dict:
+        """Per-step outputs for the pictures; text_attn (B, L): the GMC text cross-attention row of the chosen node
+        (`planner.PlannerScores.text_attn`), over the tokens `tokens` (B, L) with `token_mask`."""
         f = out.features
         g = agent.graph
-        return {"rgb": (jnp.clip(obs.rgb, 0, 1) * 255).astype(jnp.uint8), "depth": obs.depth.astype(jnp.float16),
+        attn = out.scores.text_attn
+        chosen = jnp.take_along_axis(attn, jnp.maximum(out.node, 0)[:, None, None], 1)[:, 0] if attn is not None \
+            else jnp.zeros(batch.tokens.shape, jnp.float32)
+        return {"text_attn": chosen, "tokens": batch.tokens.astype(jnp.int32), "token_mask": batch.token_mask,
+                "rgb": (jnp.clip(obs.rgb, 0, 1) * 255).astype(jnp.uint8), "depth": obs.depth.astype(jnp.float16),
                 "heatmap": f.heatmap, "cand_pos": f.cand_pos, "cand_world": out.cand_world, "cand_mask": out.cand_mask,
                 "cand_score": f.cand_score, "cand_node": out.cand_node, "obj_world": out.obj_world,
                 "obj_boxes": f.obj_boxes, "obj_score": jax.nn.sigmoid(f.obj_logits).max(-1),

@@ -9,7 +9,10 @@ planning step becomes one tile:
               candidates over the top-down map around the agent (BEV square outlined; the best 3 boxes, thin, when
               none reaches the score), (c) the fused scores s_final over STOP
               and the choosable graph nodes (the chosen one filled), (d) the top-down trajectory so far (red)
-              against the reference path (green), graph nodes (visited blue, ghosts orange) and this step's hops.
+              against the reference path (green), graph nodes (visited blue, ghosts orange) and this step's hops;
+  under them     the planner's attention over the instruction at this step: the top tokens of the GMC text
+              cross-attention row of the chosen node (`planner.PlannerScores.text_attn`, its last graph layer,
+              heads averaged) with their weights as bars (`attention_panel`).
 Outputs: `episode_{family}_{id}.png` (the tiles stacked top to bottom) and `episode_{family}_{id}.mp4` (one tile
 per frame, opencv VideoWriter: H.264 where the OpenCV build has the encoder, else mp4v).
 """
@@ -30,7 +33,8 @@ from . import evaluate as EV
 from . import eval_data as D
 from .configs import add_config_arguments
 
-__all__ = ["episode_tiles", "render_episode", "write_records", "write_strip", "write_video", "main"]
+__all__ = ["episode_tiles", "attention_panel", "top_tokens", "render_episode", "write_records", "write_strip",
+           "write_video", "main"]
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 PANEL = 240                    # px, height of the bottom panels
@@ -213,9 +217,45 @@ def trajectory_panel(scene, navgraph, episode: D.HostEpisode, path_xy, pose, rec
     return _fit(img, height)
 
 
+def top_tokens(weights, mask, tokens, k: int = 8) -> list[tuple[str, float]]:
+    """The k heaviest unmasked tokens of one attention row, heaviest first: weights (L,), mask (L,) bool, tokens:
+    their strings (L,) -> [(token, weight)]."""
+    w = np.where(np.asarray(mask, bool), np.asarray(weights, np.float64), -np.inf)
+    order = [int(i) for i in np.argsort(-w, kind="stable") if np.isfinite(w[i])][:k]
+    return [(str(tokens[i]), float(w[i])) for i in order]
+
+
+def attention_panel(pairs: list[tuple[str, float]], width: int, title: str = "attention to the instruction",
+                    height: int = 60) -> np.ndarray:
+    """One strip: the title line, then each (token, weight) in a slot of its own: the token, a bar of length
+    weight (the heaviest one the slot's width) and the weight."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    _text(img, title, (6, 13), 0.4, (0, 0, 90))
+    if not pairs:
+        _text(img, "(no instruction tokens)", (6, 32), 0.38, (90, 90, 90))
+        return img
+    slot = max(48, (width - 12) // len(pairs))
+    top = max(w for _, w in pairs) or 1.0
+    for i, (tok, w) in enumerate(pairs):
+        x = 6 + i * slot
+        if x + slot > width:
+            break
+        _text(img, tok[:14], (x, 30), 0.4, (0, 60, 0))
+        cv2.rectangle(img, (x, 35), (x + max(1, int((slot - 10) * w / top)), 44), (60, 120, 200), -1)
+        _text(img, f"{w:.3f}", (x, 56), 0.35, (60, 60, 60))
+    return img
+
+
+def _token_strings(ids) -> list[str]:
+    tok = EV._tokenizer()
+    return [tok.id_to_token(int(i)) or "?" for i in np.asarray(ids)]
+
+
 # ------------------------------------------------------------------------------------------------ tiles
-def episode_tiles(cfg, episode: D.HostEpisode, record: dict, scene, navgraph, min_score: float = 0.3) -> list:
-    """One RGB tile per planning step of an evaluated episode (a record from evaluate_split(record=True))."""
+def episode_tiles(cfg, episode: D.HostEpisode, record: dict, scene, navgraph, min_score: float = 0.3,
+                  attention_top: int = 8) -> list:
+    """One RGB tile per planning step of an evaluated episode (a record from evaluate_split(record=True));
+    attention_top: how many instruction tokens the attention strip under each frame shows."""
     tr, rc = record["trace"], record["records"]
     if not rc:
         raise ValueError("record: no per-step model outputs (run evaluate_split with record=True, policy='model')")
@@ -250,7 +290,13 @@ def episode_tiles(cfg, episode: D.HostEpisode, record: dict, scene, navgraph, mi
               (0, 0, 0))
         _text(head, (summary if t == n - 1 else "") or f"pose ({pose[0]:.2f}, {pose[1]:.2f}, "
               f"{math.degrees(pose[2]):.0f} deg)", (6, 29), 0.4, (90, 0, 0))
-        tile = np.concatenate([head, pano, np.full((4, row.shape[1], 3), 255, np.uint8), row], 0)
+        parts = [head, pano, np.full((4, row.shape[1], 3), 255, np.uint8), row]
+        if "text_attn" in rec:       # records of an older program may not have it
+            pairs = top_tokens(rec["text_attn"], rec["token_mask"], _token_strings(rec["tokens"]), attention_top)
+            parts.append(attention_panel(pairs, row.shape[1], f"planner attention to the instruction (GMC text "
+                                         f"cross-attention of the chosen {'STOP' if node == 0 else f'node {node}'}, "
+                                         f"heads averaged): top {len(pairs)} tokens"))
+        tile = np.concatenate(parts, 0)
         if t == 0:
             lines = textwrap.wrap(episode.instruction, width=max(40, row.shape[1] // 7))[:4]
             txt = np.full((16 * len(lines) + 6, row.shape[1], 3), 255, np.uint8)

@@ -70,12 +70,16 @@ def _split_heads(x: jax.Array, n_heads: int) -> jax.Array:
 
 
 def mha(params: Params, q: jax.Array, kv: jax.Array, n_heads: int, key_mask: jax.Array | None = None,
-        bias: jax.Array | None = None, *, key=None, dropout: float = 0.0, deterministic: bool = True) -> jax.Array:
+        bias: jax.Array | None = None, *, key=None, dropout: float = 0.0, deterministic: bool = True,
+        return_weights: bool = False):
     """Scaled dot-product multi-head attention of queries `q` over keys/values `kv`.
 
     q (..., Lq, d_model); kv (..., Lk, d_kv); key_mask (..., Lk) bool, True = attend; bias additive
     logits broadcastable to (..., n_heads, Lq, Lk). Leading dims of q, kv, key_mask and bias broadcast.
-    Dropout (BERT: on the attention probabilities) needs `key` when active. Returns (..., Lq, d_model).
+    Dropout (BERT: on the attention probabilities) needs `key` when active. Returns (..., Lq, d_model);
+    with return_weights also the attention probabilities (..., n_heads, Lq, Lk) before dropout (each row sums to 1
+    over the unmasked keys, exactly 0 on masked ones; an all-masked row is all 0), the very values the output was
+    computed from (the output itself is computed as without the flag).
     See the module docstring for the masking guarantees.
     """
     d_model = params["q"]["w"].shape[1]
@@ -107,10 +111,12 @@ def mha(params: Params, q: jax.Array, kv: jax.Array, n_heads: int, key_mask: jax
         probs = jax.nn.softmax(logits, axis=-1) * m
     else:
         probs = jax.nn.softmax(logits, axis=-1)
+    weights = probs
     probs = _dropout(k_drop, probs, dropout, deterministic)
 
     out = mixed_einsum("...hqk,...khd->...qhd", probs.astype(vh.dtype), vh, cdt)   # (..., Lq, H, dh)
-    return dense(params["o"], out.reshape(*out.shape[:-2], d_model))
+    out = dense(params["o"], out.reshape(*out.shape[:-2], d_model))
+    return (out, weights) if return_weights else out
 
 
 def self_attention(params: Params, x: jax.Array, n_heads: int, key_mask: jax.Array | None = None,

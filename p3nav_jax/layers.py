@@ -313,3 +313,16 @@ def scan_layers(layer_fn: Callable, per_layer: Sequence, x):
         return layer_fn(per_layer[0], x)
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *per_layer)
     return jax.lax.scan(lambda h, p: (layer_fn(p, h), None), x, stacked)[0]
+
+
+def scan_layers_aux(layer_fn: Callable, per_layer: Sequence, x):
+    """`scan_layers` for a layer_fn(p, x) -> (x, aux) that also returns something per layer: -> (x, aux of every
+    layer stacked on a leading axis (n, ...)). x goes through the same ops as in `scan_layers` (one scan, a single
+    layer applied directly). per_layer must not be empty."""
+    if len(per_layer) == 0:
+        raise ValueError("scan_layers_aux: no layers (nothing to return per layer)")
+    if len(per_layer) == 1:
+        x, aux = layer_fn(per_layer[0], x)
+        return x, jax.tree_util.tree_map(lambda a: a[None], aux)
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *per_layer)
+    return jax.lax.scan(lambda h, p: layer_fn(p, h), x, stacked)

@@ -173,10 +173,12 @@ def ground_objects(params: Params, feats: Features, text: Instruction, cfg: Mode
 
 
 def plan(params: Params, agent_state: AgentState, feats: Features, pose: jax.Array, text: Instruction,
-         cfg: ModelConfig, *, key=None, train: bool = False, with_og: bool = True) -> tuple[AgentState, StepOutput]:
+         cfg: ModelConfig, *, key=None, train: bool = False, with_og: bool = True,
+         text_attn: bool = False) -> tuple[AgentState, StepOutput]:
     """Step 2: everything after Model I. feats: `perceive`'s Features; pose (B, 3) world; with_og False skips the
-    OG head (its logits are zeros; fine-tuning does not train it). The action fields of the output are
-    placeholders until `act`."""
+    OG head (its logits are zeros; fine-tuning does not train it); text_attn: also return the planner's attention
+    over the instruction tokens (out.scores.text_attn (B, N, L), `planner.PlannerScores`; nothing else changes).
+    The action fields of the output are placeholders until `act`."""
     k_pl, k_og = split_key(key, 2)
     params = cast_kernels(params, cfg.compute_dtype)
     pose = pose.astype(jnp.float32)
@@ -186,7 +188,7 @@ def plan(params: Params, agent_state: AgentState, feats: Features, pose: jax.Arr
     step = jax.vmap(lambda g, p, e, c, m, ce: graph_step(g, p, e, c, m, ce, cfg))
     graph, cand_node = step(agent_state.graph, pose[:, :2], here_emb, cand_world, inputs.cand_mask, cand_emb)
     scores = planner_scores(params["planner"], inputs, graph, cand_node, pose, text.feats, text.mask, cfg, key=k_pl,
-                            train=train)
+                            train=train, text_attn=text_attn)
     og = _og(params, inputs, text, cfg, k_og, train) if with_og else jnp.zeros(feats.obj.shape[:2])
     b, n = pose.shape[0], graph.valid.shape[-1]
     out = StepOutput(features=feats, scores=scores, cand_world=cand_world, cand_mask=inputs.cand_mask,
@@ -213,13 +215,16 @@ def act(agent_state: AgentState, out: StepOutput, node: jax.Array) -> tuple[Agen
 
 
 def agent_step(params: Params, agent_state: AgentState, obs: Observation, text: Instruction, cfg: ModelConfig,
-               key=None, *, sample: bool = False, train: bool = False) -> tuple[AgentState, StepOutput]:
+               key=None, *, sample: bool = False, train: bool = False,
+               text_attn: bool = False) -> tuple[AgentState, StepOutput]:
     """One planning step: perceive, plan, choose (argmax of s_final, or a softmax sample when `sample`), act.
 
     params: `init`; agent_state: `init_agent_state` or the previous step's; obs: `Observation` with its pose;
-    text: `encode_instruction`; key: needed when sample or (train and dropout > 0)."""
+    text: `encode_instruction`; key: needed when sample or (train and dropout > 0); text_attn: also return the
+    planner's attention over the instruction tokens (`plan`; the row of the chosen node is
+    out.scores.text_attn[b, out.node[b]])."""
     _check_obs(obs, text, agent_state)
     k_pp, k_pl, k_act = split_key(key, 3)
     feats = perceive(params, obs, cfg, key=k_pp, train=train)
-    state, out = plan(params, agent_state, feats, obs.pose, text, cfg, key=k_pl, train=train)
+    state, out = plan(params, agent_state, feats, obs.pose, text, cfg, key=k_pl, train=train, text_attn=text_attn)
     return act(state, out, select_action(out.scores.s_final, k_act, sample))

@@ -63,6 +63,9 @@ class PlannerScores(NamedTuple):
     allowed: jax.Array       # (B, N) bool choosable targets (STOP and reachable unvisited ghosts)
     alpha: jax.Array         # () sigmoid(w)
     beta: jax.Array          # () sigmoid(v)
+    # (B, N, L) GMC's last graph layer's cross-attention from each node over the instruction tokens, averaged over
+    # the heads (rows: distributions over the unmasked tokens, 0 on padding); None unless asked for (text_attn)
+    text_attn: jax.Array | None = None
 
 
 def embedding_dim(cfg: ModelConfig) -> int:
@@ -141,18 +144,21 @@ def node_embeddings(inputs: PlannerInputs, cfg: ModelConfig) -> tuple[jax.Array,
 # -------------------------------------------------------------------------------------------- scores
 def planner_scores(params: Params, inputs: PlannerInputs, graph: GraphMemory, cand_node: jax.Array,
                    pose: jax.Array, text: jax.Array, text_mask: jax.Array, cfg: ModelConfig, *, key=None,
-                   train: bool = False) -> PlannerScores:
+                   train: bool = False, text_attn: bool = False) -> PlannerScores:
     """Score STOP and the graph nodes.
 
     inputs: `planner_inputs(...)`; graph: batched graph AFTER this step's update (`graph_memory.graph_step`);
-    cand_node (B, P) the node of each candidate; pose (B, 3) world (x, y, yaw); text (B, L, C) = T', mask (B, L).
+    cand_node (B, P) the node of each candidate; pose (B, 3) world (x, y, yaw); text (B, L, C) = T', mask (B, L);
+    text_attn: also return GMC's text cross-attention weights (`PlannerScores.text_attn`; every score is computed
+    as without it).
     """
     ks = split_key(key, 3)
     cells, s_isg = isg(params["isg"], inputs.bev, inputs.obj, inputs.map, inputs.wp, text, text_mask,
                        inputs.cand_pos, cfg, key=ks[0], train=train)
     s_pfe = pfe(params["pfe"], inputs.map, inputs.scene, text, text_mask, inputs.cand_pos, inputs.cand_mask, cfg,
                 key=ks[1], train=train)
-    s_gmc = gmc(params["gmc"], graph, pose, text, text_mask, cfg, key=ks[2], train=train)
+    s_gmc, attn = gmc(params["gmc"], graph, pose, text, text_mask, cfg, key=ks[2], train=train, text_attn=True) \
+        if text_attn else (gmc(params["gmc"], graph, pose, text, text_mask, cfg, key=ks[2], train=train), None)
     s_local = fuse_local(params["fusion"], s_isg, s_pfe)
     local_ok = jnp.concatenate([jnp.ones_like(inputs.cand_mask[:, :1]), inputs.cand_mask], 1)
     nodes = local_to_nodes(s_local, cand_node, inputs.cand_mask, graph.visited, graph.cur)
@@ -160,7 +166,8 @@ def planner_scores(params: Params, inputs: PlannerInputs, graph: GraphMemory, ca
     s_final = mask_scores(fuse_global(params["fusion"], nodes, s_gmc), allowed)
     alpha, beta = fusion_weights(params["fusion"])
     return PlannerScores(isg_cells=cells, s_isg=s_isg, s_pfe=s_pfe, s_local=mask_scores(s_local, local_ok),
-                         s_gmc=s_gmc, local_nodes=nodes, s_final=s_final, allowed=allowed, alpha=alpha, beta=beta)
+                         s_gmc=s_gmc, local_nodes=nodes, s_final=s_final, allowed=allowed, alpha=alpha, beta=beta,
+                         text_attn=attn)
 
 
 __all__ = ["PlannerInputs", "PlannerScores", "embedding_dim", "planner_init", "project_text", "planner_inputs",

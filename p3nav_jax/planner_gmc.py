@@ -23,7 +23,7 @@ from .config import ModelConfig
 from .geometry import to_agent_frame
 from .graph_memory import STOP, GraphMemory
 from .layers import (Params, dense, dense_init, embedding, embedding_init, init_program, layer_norm, layer_norm_init,
-                     mlp, mlp_init, scan_layers, split_key)
+                     mlp, mlp_init, scan_layers, scan_layers_aux, split_key)
 from .planner_pfe import graph_layer, graph_layer_init
 
 NODE_STOP, NODE_VISITED, NODE_GHOST = 0, 1, 2
@@ -69,12 +69,20 @@ def distance_bias(params: Params, graph: GraphMemory, cfg: ModelConfig) -> jax.A
 
 
 def gmc(params: Params, graph: GraphMemory, pose: jax.Array, text: jax.Array, text_mask: jax.Array,
-        cfg: ModelConfig, *, key=None, train: bool = False) -> jax.Array:
-    """Batched graph, poses (B, 3), T (B, L, C) projected + mask (B, L) -> s_gmc (B, N) raw logits."""
+        cfg: ModelConfig, *, key=None, train: bool = False, text_attn: bool = False):
+    """Batched graph, poses (B, 3), T (B, L, C) projected + mask (B, L) -> s_gmc (B, N) raw logits; with text_attn
+    (and gmc_layers >= 1), (s_gmc, the LAST graph layer's text cross-attention weights averaged over the heads
+    (B, N, L): per node a distribution over the unmasked instruction tokens, 0 on padding), s_gmc unchanged."""
     x = node_inputs(params, graph, pose, cfg)
     bias = distance_bias(params, graph, cfg)
     keys = split_key(key, 5 * max(cfg.gmc_layers, 1))
     tmask = text_mask.astype(bool)
+    per_layer = [(params["layers"][f"l{i}"], keys[5 * i:5 * i + 5]) for i in range(cfg.gmc_layers)]
+    if text_attn and per_layer:
+        layer = lambda p, x: graph_layer(p[0], x, graph.valid, bias, text, tmask, cfg, p[1], train, text_attn=True)
+        x, attn = scan_layers_aux(layer, per_layer, x)
+        return mlp(params["head"], x)[..., 0], attn[-1]
     layer = lambda p, x: graph_layer(p[0], x, graph.valid, bias, text, tmask, cfg, p[1], train)
-    x = scan_layers(layer, [(params["layers"][f"l{i}"], keys[5 * i:5 * i + 5]) for i in range(cfg.gmc_layers)], x)
-    return mlp(params["head"], x)[..., 0]
+    x = scan_layers(layer, per_layer, x)
+    s = mlp(params["head"], x)[..., 0]
+    return (s, None) if text_attn else s

@@ -44,14 +44,17 @@ def graph_layer_init(key, cfg: ModelConfig) -> Params:
 
 
 def graph_layer(lp: Params, x: jax.Array, node_mask: jax.Array, bias: jax.Array, text: jax.Array,
-                text_mask: jax.Array, cfg: ModelConfig, keys, train: bool) -> jax.Array:
-    """x (B, N, C), node_mask (B, N), bias (B, 1, N, N), text (B, L, C), text_mask (B, L); keys: 5 keys or Nones."""
+                text_mask: jax.Array, cfg: ModelConfig, keys, train: bool, text_attn: bool = False):
+    """x (B, N, C), node_mask (B, N), bias (B, 1, N, N), text (B, L, C), text_mask (B, L); keys: 5 keys or Nones.
+    -> x (B, N, C); with text_attn, (x, the text cross-attention's weights averaged over the heads (B, N, L): per
+    node a distribution over the unmasked tokens, 0 on padding)."""
     drop = dict(dropout=cfg.dropout, deterministic=not train)
-    x = residual_norm(lp["ln1"], x, mha(lp["cross_t"], x, text, cfg.n_heads, text_mask, key=keys[0], **drop),
-                      keys[1], cfg, train)
+    h, w = mha(lp["cross_t"], x, text, cfg.n_heads, text_mask, key=keys[0], return_weights=True, **drop)
+    x = residual_norm(lp["ln1"], x, h, keys[1], cfg, train)
     h = mha(lp["self_attn"], x, x, cfg.n_heads, node_mask, bias, key=keys[2], **drop)
     x = residual_norm(lp["ln2"], x, h, keys[3], cfg, train)
-    return residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), keys[4], cfg, train)
+    x = residual_norm(lp["ln3"], x, ffn(lp["ffn"], x, jax.nn.relu), keys[4], cfg, train)
+    return (x, w.mean(-3)) if text_attn else x
 
 
 @init_program
