@@ -40,6 +40,24 @@ def test_presets_load():
         get_config("tinny")
 
 
+def test_tiny_lm_is_tiny_with_the_pretrained_text_encoder():
+    """tiny-lm: tiny's every field but the instruction encoder, MiniLM's (its parameter tree is the packaged
+    MiniLM's, projected to d_model by the planner's text projection)."""
+    import jax
+    from p3nav_jax import model, text
+    tiny, lm = get_config("tiny"), get_config("tiny-lm")
+    assert dataclasses.replace(lm, name="tiny", model=tiny.model) == tiny
+    text_fields = {f for f in ModelConfig.__dataclass_fields__ if f.startswith("text_")}
+    assert {f for f in text_fields if getattr(lm.model, f) != getattr(tiny.model, f)} == text_fields
+    assert dataclasses.replace(lm.model, **{f: getattr(tiny.model, f) for f in text_fields}) == tiny.model
+    shapes = model.param_shapes(lm.model)
+    minilm, _ = text.load_pretrained()
+    assert jax.tree_util.tree_structure(shapes["text"]) == jax.tree_util.tree_structure(minilm)
+    assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda s, a: s.shape == a.shape, shapes["text"],
+                                                                minilm)))
+    assert shapes["planner"]["text_proj"]["dense"]["w"].shape == (384, lm.model.d_model)
+
+
 def test_overrides_parse_to_field_types():
     cfg = get_config("tiny", ["model.d_model=48", "optim.lr=3e-4", "optim.schedule=linear", "seed=7",
                               "env.mode=discrete", "name=run1", "model.bev_cell=0.25"])

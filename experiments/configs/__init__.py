@@ -1,6 +1,7 @@
 """Named config presets and the top-level `Config`.
 
-`tiny` runs on 2 CPU cores (tests, CI, `make train`); `paper` is the GPU configuration. Ablations are
+`tiny` runs on 2 CPU cores (tests, CI, `make train`); `tiny-lm` is tiny with the pretrained MiniLM instruction
+encoder; `paper` is the GPU configuration. Ablations are
 presets derived from `paper` by changing fields (`derive`).
 """
 from __future__ import annotations
@@ -115,3 +116,19 @@ def tiny() -> Config:
                           log_every=2, ckpt_every=10),
         eval=EvalConfig(batch_size=4, max_steps_r2r=10, max_steps_rxr=15, max_steps_reverie=10),
     )
+
+
+@register("tiny-lm")
+def tiny_lm() -> Config:
+    """`tiny` with the pretrained all-MiniLM-L6-v2 instruction encoder (hidden 384, 6 layers) instead of the
+    2-layer random BERT of hidden 32, projected to d_model = 32 by the planner's text projection (T' =
+    LN(Linear(384 -> 32)), as every preset's). Pretraining stage 2 trains the encoder with the rest (MLM included);
+    fine-tuning keeps it frozen (the planner, its text projection included, is what trains). Its data are tiny's
+    (data.map_text_encoder stays random). Cost on a shared 2-core CPU (2026-12-22, measured per call, not per
+    training step): an encode of B 2 x L 96 tokens 365 ms (tiny's 6 ms), its gradient 1.5 s (21 ms), the MLM loss
+    gradient 4.3 s (0.45 s); compiles 4-30 s, as tiny's. So some +1.5 s per pretraining iteration (+4 s on MLM
+    ones) and +0.4 s per fine-tuning one at batch 2: about +1 to 1.5 min on `make train`'s 24 + 12 iterations,
+    but minutes more at the hundreds of iterations a CPU run that learns needs; `tiny` keeps the random encoder."""
+    t = tiny()
+    return derive(t, "tiny-lm", model=dict(text_encoder="minilm", text_hidden=384, text_layers=6, text_heads=12,
+                                           text_intermediate=1536, text_max_positions=512))
