@@ -153,6 +153,9 @@ for _name, _set, _expected in [
         ("iters_negative", "train.pretrain_iters=-5", "'train.pretrain_iters' must be >= 0"),
         ("train_houses_zero", "data.train_houses=0", "'data.train_houses' must be >= 1, got 0"),
         ("val_paths_zero", "data.r2r_paths_val_seen=0", "'data.r2r_paths_val_seen' must be >= 1"),
+        ("pose_jitter_negative", "train.pose_jitter_m=-0.5", "'train.pose_jitter_m' must be >= 0.0, got -0.5"),
+        ("heading_jitter_above_180", "train.heading_jitter_deg=270", "'train.heading_jitter_deg' must be in [0, 180]"),
+        ("goals_per_start_zero", "data.r2r_goals_per_start=0", "'data.r2r_goals_per_start' must be >= 1, got 0"),
         ("b1_above_one", "optim.b1=1.5", "'optim.b1' must be in [0, 1)"),
         ("stop_prob_above_one", "eval.random_stop_prob=2", "'eval.random_stop_prob' must be in [0, 1]"),
         ("render_height_zero", "env.render.height=0", "'env.render.height' must be >= 1"),
@@ -239,6 +242,11 @@ for _name, _args, _expected in [
         ("family_unknown", ["--family", "nosuch"], "--family: family = 'nosuch': expected one of"),
         ("split_unknown", ["--split", "val_unsen"], "--split 'val_unsen': expected comma-separated names"),
         ("max_episodes_negative", ["--max-episodes", "-1"], "--max-episodes must be >= 0, got -1"),
+        ("instructions_unknown", ["--instructions", "false"],
+         "--instructions 'false': expected true, shuffled or both comma-separated (true,shuffled)"),
+        ("instructions_empty_item", ["--instructions", "true,,shuffled"], "--instructions 'true,,shuffled': expected"),
+        ("instructions_shuffled_baseline", ["--instructions", "true,shuffled"],
+         "--instructions true,shuffled: shuffled instructions need --policy model"),
         ("model_without_checkpoint", ["--policy", "model"], "--checkpoint is required for --policy model")]:
     case(f"eval_{_name}", _expected)(lambda w, tmp, _a=_args: _eval(w, tmp, *_a))
 
