@@ -138,7 +138,9 @@ class DataConfig:
     # targets: pose grid of map-semantics latents, objects, waypoints
     pose_spacing: float = 0.5           # metres between grid poses
     pose_headings: int = 4
-    map_target: Literal["template_text", "semantic_map"] = "template_text"
+    # map-semantics targets (experiments.map_semantics): template_text (T), semantic_map (V_m) or a plug-in
+    # encoder "package.module:NAME" (e.g. a vision-language model, the paper's V_e / V_i)
+    map_target: str = "template_text"
     map_text_encoder: Literal["minilm", "random"] = "minilm"
     map_raster_resolution: float = 0.1  # top-down semantic map cell (metres)
     semantic_pool: int = 5              # semantic_map latent: per-class fractions on a pool x pool grid

@@ -19,7 +19,9 @@ House files are named by the house seed; an episode's scene_id is the path of it
 npz keys: geom_* (the Scene slot arrays), vp_xy, vp_mask, vp_room, vp_door, adjacency, vp_geodesic, occupancy,
 occ_origin, visible, vis_distance (viewpoint x object), pose_origin, pose_shape, pose_valid, map_text_index
 (ny, nx, A), map_semantic (ny, nx, A, C_m) float16, map_labels (ny, nx, A, S, S) uint8; houses/000123_text.npz:
-map_text_latents (U, C_m) float16, the embedded map descriptions (`template_text`), row u = json map_texts[u].
+map_text_latents (U, C_m) float16, the embedded map descriptions (`template_text`), row u = json map_texts[u];
+houses/000123_map.npz (only with a map-semantics plug-in, `experiments.map_semantics`): map_latents (ny, nx, A, C_m)
+float16 and map_target, the plug-in's name.
 """
 from __future__ import annotations
 
@@ -180,6 +182,10 @@ def load_house(root, seed: int) -> HouseRecord:
     if text.is_file():
         with np.load(text) as z:
             arrays["map_text_latents"] = z["map_text_latents"]
+    plug = root / "houses" / f"{stem}_map.npz"
+    if plug.is_file():
+        with np.load(plug) as z:
+            arrays["map_latents"], arrays["map_latents_target"] = z["map_latents"], str(z["map_target"])
     return HouseRecord(meta, arrays)
 
 
@@ -256,9 +262,12 @@ def _house_geometry(meta_path: str, npz_path: str, *_mtimes) -> HouseGeometry:
 # ------------------------------------------------------------------------------------------- arrays
 def load_tables(root, seeds: list[int], map_target: str, max_objects: int | None = None) -> HouseTables:
     """Stacked `targets.HouseTables` of the given houses (row k = seeds[k]); map_target picks the latent table:
-    'template_text' (embedded descriptions) or 'semantic_map'."""
-    if map_target not in ("template_text", "semantic_map"):
-        raise ValueError(f"map_target = {map_target!r}: expected 'template_text' or 'semantic_map'")
+    'template_text' (embedded descriptions), 'semantic_map', or a map-semantics plug-in 'package.module:NAME'
+    (`experiments.map_semantics`) whose targets the build stored in houses/NNNNNN_map.npz."""
+    plugin = map_target not in ("template_text", "semantic_map")
+    if plugin and not (isinstance(map_target, str) and ":" in map_target):
+        raise ValueError(f"data.map_target = {map_target!r}: expected 'template_text', 'semantic_map' or a plug-in "
+                         f"'package.module:NAME'")
     tabs = []
     for s in seeds:
         rec = load_house(root, s)
@@ -269,7 +278,10 @@ def load_tables(root, seeds: list[int], map_target: str, max_objects: int | None
                 raise ValueError(f"house {house_id(s)}: no map_text_latents stored (text embedding not built)")
             lat, idx = a["map_text_latents"], a["map_text_index"]
         else:
-            sem = a["map_semantic"]
+            if plugin and a.get("map_latents_target") != map_target:
+                raise ValueError(f"house {house_id(s)}: no targets of data.map_target = {map_target!r} stored "
+                                 f"(found {a.get('map_latents_target')!r}); build the dataset with it")
+            sem = a["map_latents"] if plugin else a["map_semantic"]
             lat = sem.reshape(-1, sem.shape[-1])
             idx = np.arange(len(lat), dtype=np.int32).reshape(sem.shape[:3])
         grid = {"origin": a["pose_origin"], "shape": tuple(int(v) for v in a["pose_shape"])}

@@ -282,15 +282,20 @@ def describe_crop(scene: Scene, pose, extent: float, room_crop: np.ndarray, k_ob
     return text
 
 
-def build_pose_grid(scene: Scene, spec: TargetSpec, data_cfg, points=None, navgraph=None) -> dict:
+def build_pose_grid(scene: Scene, spec: TargetSpec, data_cfg, points=None, navgraph=None,
+                    encoders: dict | None = None) -> dict:
     """Per-house pose grid of map-semantics targets (host, numpy).
 
     Poses are computed where an agent can be: inside a room and, given a navgraph, on a free occupancy cell;
     every other grid pose takes the values of the nearest computed one (a lookup there comes from an agent
     pressed against an obstacle, whose nearest free pose describes it best).
+    encoders: output key -> encode(crops (N, n, n) uint8, texts N str) -> (N, C_m), the map-semantics hook
+    (`experiments.map_semantics`) called once on the N computed poses; default {'semantic': the `semantic_map`
+    latents}, and 'semantic' is computed that way when the dict lacks it.
     -> {'origin' (2,), 'shape' (ny, nx), 'valid' (ny, nx) bool (computed), 'text_index' (ny, nx, A) int32
-    into 'texts' (U,) list of str, 'semantic' (ny, nx, A, C_m) float16 `semantic_map` latents, 'labels'
-    (ny, nx, A, S, S) uint8 BEV-resolution class map of each crop}. Headings a * 2 pi / A.
+    into 'texts' (U,) list of str, 'semantic' (ny, nx, A, C_m) float16 `semantic_map` latents (and every other
+    key of encoders, same shape), 'labels' (ny, nx, A, S, S) uint8 BEV-resolution class map of each crop}.
+    Headings a * 2 pi / A.
     """
     res = float(data_cfg.map_raster_resolution)
     raster, r_origin = house_semantic_raster(scene, res, points)
@@ -323,19 +328,28 @@ def build_pose_grid(scene: Scene, spec: TargetSpec, data_cfg, points=None, navgr
     poses = np.array([(X[iy, ix], Y[iy, ix], 2 * math.pi * a / A) for iy, ix in zip(vy, vx) for a in range(A)])
     crops = crop_labels(raster, r_origin, res, poses, spec.extent)
     rcrops = crop_labels(rooms, r_origin, res, poses, spec.extent)
-    sem = semantic_latents(crops, int(data_cfg.semantic_pool), spec.latent_dim)
     lab = bev_labels(crops, spec.bev_size)
     texts, tindex = [], {}
     tid = np.array([tindex.setdefault(describe_crop(scene, p, spec.extent, rc, int(data_cfg.template_objects)),
                                       len(tindex)) for p, rc in zip(poses, rcrops)], np.int32)
     texts = sorted(tindex, key=tindex.get)
+    encoders = dict(encoders or {})
+    encoders.setdefault("semantic", lambda c, _t: semantic_latents(c, int(data_cfg.semantic_pool), spec.latent_dim))
+    pose_texts = [texts[k] for k in tid]
+    latents = {}
+    for key, encode in encoders.items():
+        z = np.asarray(encode(crops, pose_texts))
+        if z.shape != (len(poses), spec.latent_dim):
+            raise ValueError(f"map-semantics encoder {key!r}: shape {z.shape}, expected ({len(poses)}, "
+                             f"{spec.latent_dim}) (model.map_latent_dim)")
+        latents[key] = z
     flat = {(int(iy), int(ix)): k for k, (iy, ix) in enumerate(zip(vy, vx))}
     pick = np.array([[flat[tuple(src[iy, ix])] for ix in range(nx)] for iy in range(ny)])  # (ny, nx)
     per = (pick[..., None] * A + np.arange(A)).reshape(-1)
     S, C = spec.bev_size, spec.latent_dim
     return {"origin": origin, "shape": (ny, nx), "valid": valid,
             "text_index": tid[per].reshape(ny, nx, A), "texts": texts,
-            "semantic": sem[per].reshape(ny, nx, A, C).astype(np.float16),
+            **{k: z[per].reshape(ny, nx, A, C).astype(np.float16) for k, z in latents.items()},
             "labels": lab[per].reshape(ny, nx, A, S, S)}
 
 

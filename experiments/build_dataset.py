@@ -13,6 +13,8 @@ into place. The hash covers the config sections that shape the data (`data_secti
 and action step, data with its episode_seed, the model's BEV / waypoint / latent sizes and, for a random text
 encoder, its sizes) and the source files that generate it, so a rerun with the same config and code only prints the summary.
 
+The map-semantics targets go through one hook (`experiments.map_semantics`, named by data.map_target: the two
+built-ins below are always built, a plug-in such as a vision-language model adds houses/NNNNNN_map.npz).
 The map descriptions (`template_text` targets) are embedded here by the frozen sentence encoder
 (`p3nav_jax.text`, all-MiniLM-L6-v2 or, with data.map_text_encoder='random', a small random BERT), the one
 place where envs_mjx data meets p3nav_jax. When the encoder's width differs from model.map_latent_dim the
@@ -40,6 +42,7 @@ from envs_mjx import episodes as E
 from envs_mjx import episodes_io as eio
 from envs_mjx import instructions as I
 from envs_mjx import targets as T
+from experiments import map_semantics
 from experiments.configs import Config, ConfigError, add_config_arguments, get_config, to_dict
 from experiments.user_errors import check_output_dir, cli_main
 from p3nav_jax.checkpoint import config_differences
@@ -47,7 +50,7 @@ from p3nav_jax.checkpoint import config_differences
 ROOT = Path(__file__).resolve().parent.parent
 SOURCES = [ROOT / "envs_mjx" / f for f in ("scenes.py", "navgraph.py", "export.py", "episodes.py", "instructions.py",
                                            "targets.py", "episodes_io.py", "scene_types.py", "dataset.py", "expert.py")]
-SOURCES += [ROOT / "p3nav_jax" / "text.py", Path(__file__).resolve()]
+SOURCES += [ROOT / "p3nav_jax" / "text.py", ROOT / "experiments" / "map_semantics.py", Path(__file__).resolve()]
 ROLES = ("seen", "val_unseen", "test_unseen")
 _ROLE_SPLITS = {"seen": ("train", "val_seen"), "val_unseen": ("val_unseen",), "test_unseen": ("test_unseen",)}
 _TEXT_PROJ_SEED = 0x7E47
@@ -138,7 +141,15 @@ def build_house(seed: int, cfg: Config, work: str) -> dict:
         return rec
     ctx = E.house_context(scene, nav, cfg.env.agent.camera_height)
     spec = T.target_spec(cfg.model, cfg.data, cfg.env.scene)
-    grid = T.build_pose_grid(scene, spec, cfg.data, navgraph=nav)
+    # the map-semantics hook: V_m always (houses/NNNNNN.npz map_semantic), a plug-in's targets beside it; T is
+    # embedded later over the deduplicated texts of all houses (embed_house_texts)
+    encoders = {"semantic": map_semantics.make_encoder(cfg, "semantic_map").encode}
+    if not map_semantics.is_builtin(cfg.data.map_target):
+        encoders["map_latents"] = map_semantics.make_encoder(cfg).encode
+    grid = T.build_pose_grid(scene, spec, cfg.data, navgraph=nav, encoders=encoders)
+    if "map_latents" in grid:
+        ds.atomic_save_npz(work / "houses" / f"{stem}_map.npz",
+                           {"map_latents": grid.pop("map_latents"), "map_target": np.array(cfg.data.map_target)})
     ds.write_house(work, scene, nav, ctx.visible, ctx.distance, grid)
     roles = {}
     for role, splits in _ROLE_SPLITS.items():
@@ -259,7 +270,8 @@ def embed_house_texts(cfg: Config, work: Path, seeds: list[int], progress: bool 
             cache = dict(zip(z["texts"].tolist(), z["latents"]))
     missing = [t for t in uniq if t not in cache]
     if missing:
-        embed = make_embedder(cfg)
+        encoder = map_semantics.make_encoder(cfg, "template_text")      # reads the text alone: deduplicated here
+        embed = lambda texts: map_semantics.map_semantics(None, texts, encoder)
         chunk = 16 * cfg.data.text_batch
         bar = tqdm(total=len(missing), desc="map texts", unit="text", disable=not progress, file=sys.stdout)
         for i in range(0, len(missing), chunk):

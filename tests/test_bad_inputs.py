@@ -171,6 +171,8 @@ for _name, _set, _expected in [
         ("unknown_key", "model.d_modle=3", "unknown config key 'model.d_modle' (did you mean 'model.d_model'?)"),
         ("wrong_type", "optim.lr=fast", "config key 'optim.lr': cannot parse 'fast' as float"),
         ("bad_literal", "optim.schedule=exponential", "must be one of ['cosine', 'linear', 'constant']"),
+        ("map_target_typo", "data.map_target=semantic", "'data.map_target' must be 'template_text', 'semantic_map' "
+                                                         "or a plug-in 'package.module:NAME', got 'semantic'"),
         ("xla_options_garbage", "train.xla_options=garbage", "expected comma-separated KEY=VALUE XLA options"),
         ("unknown_baseline", "eval.train_baselines=nosuch", "eval.train_baselines: ['nosuch'] are not baselines")]:
     case(f"config_{_name}", _expected)(lambda w, tmp, _s=_set: _train(w, tmp, _s))

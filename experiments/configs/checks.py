@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import Any, Callable
 
 from .overrides import ConfigError
@@ -16,6 +17,7 @@ from .overrides import ConfigError
 __all__ = ["check_config", "RULES"]
 
 _Rule = tuple[Callable[[Any], bool], str]
+_PLUGIN = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")     # as experiments.map_semantics.PLUGIN_PATTERN
 
 
 def _at_least(lo) -> _Rule:
@@ -170,6 +172,10 @@ def check_config(cfg) -> None:
     if sum(tasks) <= 0:
         raise ConfigError("config keys 'train.task_mlm', 'train.task_sap', 'train.task_og': expected at least one "
                           "positive task weight, got all 0")
+    target = values.get("data.map_target")
+    # a built-in map-semantics target or a plug-in encoder (experiments.map_semantics; imported by the build)
+    if target is not None and target not in ("template_text", "semantic_map") and not _PLUGIN.match(str(target)):
+        raise _fail("data.map_target", "'template_text', 'semantic_map' or a plug-in 'package.module:NAME'", target)
     split = values.get("eval.split")
     if split is not None:
         from envs_mjx.episodes import SPLITS
