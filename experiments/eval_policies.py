@@ -24,6 +24,7 @@ from envs_mjx import agent_env
 from envs_mjx.env import NavEnv, State, wrap_angle
 from p3nav_jax import model as M
 
+from . import module_metrics
 from .eval_data import EvalBatch
 
 __all__ = ["POLICIES", "POLICY_ID", "PolicyState", "Action", "Policies", "nearest_viewpoint", "ground_objects"]
@@ -79,7 +80,7 @@ def ground_objects(obj_world: jax.Array, og_logits: jax.Array, batch: EvalBatch,
 
 class Policies:
     """The four policies as lax.switch branches: (params, ps, st, batch, tables, keys, t, discrete) ->
-    (ps, Action, record); keys (B,) and t (B,) are each episode's key and planning step (episodes of one batch
+    (ps, Action, record[, modules]) (the model's module quantities with spec.modules); keys (B,) and t (B,) are each episode's key and planning step (episodes of one batch
     may be at different steps), so an episode's decisions never depend on the rest of its batch."""
 
     def __init__(self, cfg, env: NavEnv, spec):
@@ -92,7 +93,14 @@ class Policies:
         hops, mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, self.spec.max_hops)
         pred = ground_objects(out.obj_world, out.og_logits, batch, self.spec.grounding_radius)
         act = Action(stop=out.stop, hops=hops, hop_mask=mask, pred_object=pred)
-        return ps._replace(agent=agent), act, self._model_record(obs, out, agent) if self.spec.record else {}
+        rec = self._model_record(obs, out, agent) if self.spec.record else {}
+        if not self.spec.modules:
+            return ps._replace(agent=agent), act, rec
+        if tables is None:
+            raise ValueError("eval.module_metrics needs the target tables (experiments.evaluate.prepare loads them)")
+        # Figure 3: the modules' outputs against the targets at the pose they perceived from
+        mod = module_metrics.step_quantities(self.cfg, out.features, tables, batch.house, obs.pose)
+        return ps._replace(agent=agent), act, rec, mod
 
     @staticmethod
     def _model_record(obs, out: M.StepOutput, agent: M.AgentState) -> dict:

@@ -41,6 +41,7 @@ from p3nav_jax import model as M
 
 from . import eval_data as D
 from . import eval_policies as EP
+from . import module_metrics as MM
 from . import rollout as R
 from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
@@ -203,7 +204,7 @@ def make_tokenizer(cfg) -> Callable:
 
 
 def _load_tables(cfg, root: Path, scene_ids: Iterable[str]):
-    """Stacked target tables of the houses (external waypoints only) and scene_id -> row."""
+    """Stacked target tables of the houses (external waypoints, module metrics) and scene_id -> row."""
     ids = sorted(set(scene_ids))
     tables = ds.load_tables(root, [ds.seed_of(s) for s in ids], cfg.data.map_target)
     return tables, {s: i for i, s in enumerate(ids)}
@@ -264,6 +265,7 @@ def _episode_records(fam: str, batches, record: bool) -> list[dict]:
                 t = int(out.planning_steps[i])
                 rec["trace"] = {k: v[:t, i] for k, v in out.trace.items()}
                 rec["records"] = {k: v[:t, i] for k, v in out.records.items()}
+                rec["modules"] = {k: v[:t, i] for k, v in out.modules.items()}
             recs.append(rec)
     return recs
 
@@ -325,11 +327,17 @@ def prepare(cfg, split: str, root=None, max_episodes: int | None = None, record:
     tokenize = tokenize or make_tokenizer(cfg)
     own = split_sizes(cfg, root, split, tokenize, max_episodes)
     sizes = own if sizes is None else merge_sizes(own, sizes)
+    spec = R.rollout_spec(cfg, D.FAMILIES, record)
     tables, rows = None, None
-    if cfg.model.external_waypoints:
-        sids = [e.scene_id for fam in D.FAMILIES for e in ds.load_split(root, fam, split)[0]]
+    if cfg.model.external_waypoints or spec.modules:
+        sids = []
+        for fam in D.FAMILIES:
+            try:
+                sids += [e.scene_id for e in ds.load_split(root, fam, split, check=False)[0]]
+            except FileNotFoundError:
+                continue
         tables, rows = _load_tables(cfg, root, sids)
-    return Prepared(root, split, max_episodes, {}, sizes, R.rollout_spec(cfg, D.FAMILIES, record), tables, rows)
+    return Prepared(root, split, max_episodes, {}, sizes, spec, tables, rows)
 
 
 def _family_episodes(cfg, prep: Prepared, fam: str) -> list[D.HostEpisode]:
@@ -358,7 +366,9 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     split, shared between calls; episode_ids: evaluate only these episodes.
     -> (metrics: {metric: mean, 'sr_ci', 'spl_ci': [lo, hi], 'n', 'family', 'split', 'policy', 'seconds'},
         records: one dict per episode: episode_id, metrics, path (T, 3) world poses, stopped, planning_steps,
-        actions, pred_object, target_object, final_vp, instruction [, trace, records]).
+        actions, pred_object, target_object, final_vp, instruction [, trace, records, modules]).
+    With eval.module_metrics the model's metrics also hold Figure 3's (`module_metrics.summarise`: det_map,
+    det_mar, wp_open, wp_chamfer, wp_hausdorff, map_cos, module_steps).
     """
     fam = D.canonical_family(family)
     tokenize = make_tokenizer(cfg)
@@ -387,6 +397,8 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     records = _episode_records(fam, batches, record)
     per_ep = {k: np.array([r["metrics"][k] for r in records]) for k in records[0]["metrics"]}
     metrics = aggregate_family(fam, per_ep, cfg.eval.bootstrap_samples, cfg.eval.bootstrap_seed)
+    if prep.spec.modules and policy == "model":       # Figure 3 (the baselines have no modules)
+        metrics.update(MM.summarise(MM.gather(batches), cfg.model))
     metrics.update(family=fam, split=split, policy=policy, seconds=time.time() - t0)
     return metrics, records
 

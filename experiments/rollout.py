@@ -72,9 +72,12 @@ class RolloutSpec(NamedTuple):
     random_min_distance: float
     random_max_distance: float
     log_steps: bool = False      # print planning rounds and batches (eval.log_steps; host side: not in the program)
+    modules: bool = False        # per-step intermediate-module quantities of the model (`module_metrics`, Figure 3)
 
 
-def rollout_spec(cfg, families=FAMILIES, record: bool = False) -> RolloutSpec:
+def rollout_spec(cfg, families=FAMILIES, record: bool = False, modules: bool | None = None) -> RolloutSpec:
+    """modules: compute the Figure 3 quantities in the program (default eval.module_metrics; needs the target
+    tables at run time)."""
     e = cfg.eval
     hops = e.max_hops if e.max_hops > 0 else int(getattr(getattr(cfg, "train", None), "max_hops", 8))
     if hops < 1:
@@ -84,7 +87,8 @@ def rollout_spec(cfg, families=FAMILIES, record: bool = False) -> RolloutSpec:
             raise ValueError(f"eval.{f} = {getattr(e, f)}: expected >= 1")
     return RolloutSpec(max(step_limit(cfg, f) for f in families), min(hops, cfg.model.graph_max_nodes - 1),
                        bool(record), float(e.grounding_radius), float(e.random_stop_prob),
-                       float(e.random_min_distance), float(e.random_max_distance), bool(e.log_steps))
+                       float(e.random_min_distance), float(e.random_max_distance), bool(e.log_steps),
+                       bool(e.module_metrics if modules is None else modules))
 
 
 def eval_env_config(env_cfg):
@@ -101,7 +105,9 @@ class RolloutOutput(NamedTuple):
     path (B, L, 3) executed poses, path_len (B,); planning_steps (B,) steps taken; actions (B,) low-level actions
     (STOP included); pred_object (B,); final_vp (B,) nearest viewpoint at the end; stopped (B,) ended by STOP (not
     by the action budget); trace: per planning step (leading axis T) pose (T, B, 3) at decision time, active (T, B),
-    stop, hops, hop_mask; records: the model's per-step outputs (T, B, ...) when spec.record, else {}; rounds ()
+    stop, hops, hop_mask; records: the model's per-step outputs (T, B, ...) when spec.record, else {}; modules: the
+    model's per-step intermediate-module quantities (T, B, ...) (`module_metrics.step_quantities`; 'valid' False
+    on the other policies' steps) when spec.modules, else {}; rounds ()
     planning rounds and iterations () loop iterations (each one low-level action of every walking episode) the
     batch took: its schedule, which `plan_quorum` sets and the per-episode results do not depend on."""
     metrics: dict
@@ -116,6 +122,7 @@ class RolloutOutput(NamedTuple):
     records: dict
     rounds: jax.Array
     iterations: jax.Array
+    modules: dict
 
 
 # ================================================================================================ program
@@ -132,6 +139,7 @@ class _Loop(NamedTuple):
     t: jax.Array
     trace: dict
     records: dict
+    modules: dict
     rounds: jax.Array
     iterations: jax.Array
 
@@ -193,13 +201,16 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
         t0 = jnp.zeros((b,), jnp.int32)
         keys0 = jax.random.split(k_loop, b)
         # per-step model outputs (pictures): the other branches return zeros of the same shapes
-        rec_shape = jax.eval_shape(lambda p, s, e, bt, tb, k: pol.model(p, s, e, bt, tb, k, t0, discrete)[2],
-                                   params, ps, st, batch, tables, keys0) if spec.record else {}
+        rec_shape, mod_shape = jax.eval_shape(lambda p, s, e, bt, tb, k: pol.model(p, s, e, bt, tb, k, t0, discrete)[2:],
+                                              params, ps, st, batch, tables, keys0)
 
         def pad_record(fn):
+            """Every branch returns the model's record and module structures (zeros where it has none)."""
             def wrapped(*a):
-                ps2, act, rec = fn(*a)
-                return ps2, act, rec if rec else _zeros_like_shapes(rec_shape)
+                ps2, act, rec, *mod = fn(*a)
+                mod = mod[0] if mod else {}
+                return (ps2, act, rec if rec else _zeros_like_shapes(rec_shape),
+                        mod if mod else _zeros_like_shapes(mod_shape))
             return wrapped
 
         wrapped = [pad_record(f) for f in branches]
@@ -208,17 +219,19 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
                        "hops": ((h, 2), jnp.float32), "hop_mask": ((h,), bool)}
         trace0 = {k: jnp.zeros((spec.max_steps, b) + shp, dt) for k, (shp, dt) in trace_shape.items()}
         records0 = {k: jnp.zeros((spec.max_steps,) + r.shape, r.dtype) for k, r in rec_shape.items()}
+        modules0 = {k: jnp.zeros((spec.max_steps,) + r.shape, r.dtype) for k, r in mod_shape.items()}
         no_hops = jnp.zeros((b, h, 2), jnp.float32), jnp.zeros((b, h), bool)
         c0 = _Loop(walk=walk_start(st, *no_hops), ps=ps, pending=jnp.zeros((b,), bool),
                    pend_stop=jnp.zeros((b,), bool), pend_final=jnp.zeros((b,), bool), t=t0, trace=trace0,
-                   records=records0, rounds=jnp.int32(0), iterations=jnp.int32(0))
+                   records=records0, modules=modules0, rounds=jnp.int32(0), iterations=jnp.int32(0))
 
         def plan(c: _Loop) -> _Loop:
             """A planning round: every running episode whose last step is concluded decides its next one."""
             st = c.walk.state
             need = ~st.done & batch.valid & ~c.pending
             keys = jax.vmap(jax.random.fold_in)(keys0, c.t)
-            ps2, act, rec = jax.lax.switch(policy_id, wrapped, params, c.ps, st, batch, tables, keys, c.t, discrete)
+            ps2, act, rec, mod = jax.lax.switch(policy_id, wrapped, params, c.ps, st, batch, tables, keys, c.t,
+                                                discrete)
             hop_mask = act.hop_mask & ~act.stop[:, None] & need[:, None]
             begun = agent_env.begin_walks(env, st, act.hops, hop_mask, discrete, nav)
             walk = agent_env.select_rows(need, begun, c.walk)
@@ -226,13 +239,15 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
             trace = _write_step(c.trace, {"pose": st.pose, "active": need, "stop": act.stop & need,
                                           "hops": act.hops, "hop_mask": hop_mask}, c.t, need)
             records = _write_step(c.records, rec, c.t, need)
+            modules = _write_step(c.modules, mod, c.t, need)
             # always in the program, told or not by the host (StepLog.on): one program for both settings
             jax.debug.callback(log.round, c.rounds, need.sum(), (~st.done & batch.valid).sum(),
                                jnp.max(jnp.where(need, c.t, -1)), st.step_count.max())
             return c._replace(walk=walk, ps=ps2, pending=c.pending | need,
                               pend_stop=jnp.where(need, act.stop, c.pend_stop),
                               pend_final=jnp.where(need, c.t >= limit - 1, c.pend_final),
-                              t=c.t + need.astype(jnp.int32), trace=trace, records=records, rounds=c.rounds + 1)
+                              t=c.t + need.astype(jnp.int32), trace=trace, records=records, modules=modules,
+                              rounds=c.rounds + 1)
 
         def conclude(c: _Loop) -> _Loop:
             """Episodes whose step's walk is over: STOP (the policy's, or the step limit's) and the policy state
@@ -286,7 +301,7 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
         return RolloutOutput(metrics=metrics, path=st.path, path_len=st.path_len, planning_steps=c.t,
                              actions=st.step_count, pred_object=ps.pred_object, final_vp=final_vp,
                              stopped=ps.stopped, trace=trace, records=c.records if spec.record else {},
-                             rounds=c.rounds, iterations=c.iterations)
+                             rounds=c.rounds, iterations=c.iterations, modules=c.modules)
 
     return jax.jit(run)
 
@@ -314,7 +329,7 @@ def rollout_fn(cfg, spec: RolloutSpec):
     and batch of the same shapes reuses one compiled program:
         fn(params, batch: EvalBatch, tables (HouseTables or None), policy_id, discrete, step_limit, key, quorum)
             -> RolloutOutput
-    tables are read only when cfg.model.external_waypoints (pass None otherwise)."""
+    tables are read when cfg.model.external_waypoints or spec.modules (pass None otherwise)."""
     return _program_for(cfg, spec)[0]
 
 

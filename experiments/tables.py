@@ -6,6 +6,9 @@ them: rates in [0, 1] (printed x 100 as the paper does), NE in metres, optional 
 
 - Table 1 (SynREVERIE, paper Table 1): per split (Validation Unseen, Test Unseen, ...) SR, SPL, RGS, RGSPL.
 - Table 2 (paper Table 2): per split, SynR2R-CE NE, OSR, SR, SPL | SynRxR-CE NE, SR, SPL, nDTW, SDTW.
+- Figure 3 (`format_figure3`, the paper's intermediate-module metrics as a table): per split, one row per model row
+  and family: BEV detection mAP / mAR at IoU 0.5, waypoint %Open, Chamfer and Hausdorff (metres), cosine
+  similarity of the map semantics, and the number of planning steps they pool (`experiments.module_metrics`).
 - Ablation tables (paper Tables 4-7, `format_ablation`): validation unseen, SynREVERIE SR, SPL | SynR2R-CE SR, SPL |
   SynRxR-CE SR, SPL, nDTW, SDTW, one row per variant.
 Markdown has no multi-column headers, so the group goes into each column title ("R2R-CE SR↑").
@@ -18,8 +21,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-__all__ = ["format_tables", "format_table1", "format_table2", "format_ablation", "results_to_json", "cell",
-           "SPLIT_TITLES", "ABLATION_COLUMNS"]
+__all__ = ["format_tables", "format_table1", "format_table2", "format_figure3", "format_ablation", "results_to_json",
+           "cell", "SPLIT_TITLES", "ABLATION_COLUMNS", "FIGURE3"]
 
 SPLIT_TITLES = {"val_unseen": "Validation Unseen", "test_unseen": "Test Unseen", "val_seen": "Validation Seen",
                 "train": "Train"}
@@ -30,6 +33,10 @@ _LOWER_BETTER = {"ne"}
 _SHORT = {"SynREVERIE": "REVERIE", "SynR2R-CE": "R2R-CE", "SynRxR-CE": "RxR-CE"}
 TABLE1 = ("sr", "spl", "rgs", "rgspl")
 TABLE2 = (("SynR2R-CE", ("ne", "osr", "sr", "spl")), ("SynRxR-CE", ("ne", "sr", "spl", "ndtw", "sdtw")))
+# Figure 3: (metric key, title, scale, digits)
+FIGURE3 = (("det_map", "BEV mAP@0.5↑", 100.0, 2), ("det_mar", "BEV mAR@0.5↑", 100.0, 2),
+           ("wp_open", "Waypoint %Open↑", 100.0, 2), ("wp_chamfer", "Chamfer↓ (m)", 1.0, 3),
+           ("wp_hausdorff", "Hausdorff↓ (m)", 1.0, 3), ("map_cos", "Map cos sim↑", 1.0, 3))
 ABLATION_COLUMNS = (("SynREVERIE", ("sr", "spl")), ("SynR2R-CE", ("sr", "spl")),
                     ("SynRxR-CE", ("sr", "spl", "ndtw", "sdtw")))
 
@@ -98,12 +105,40 @@ def format_table2(results: dict) -> str:
     return "\n\n".join(out)
 
 
+def _scaled(metrics: dict, key: str, scale: float, digits: int) -> str:
+    v = metrics.get(key)
+    if v is None or not math.isfinite(float(v)):
+        return "–"
+    return f"{float(v) * scale:.{digits}f}"
+
+
+def format_figure3(results: dict) -> str:
+    """The intermediate-module metrics (paper Figure 3) of every row and family that has them (metrics with
+    'module_steps' > 0), one table per split; '' when none has."""
+    out = []
+    for s in _SPLIT_ORDER + tuple(sorted({sp for r in results.values() for f in r.values() for sp in f}
+                                          - set(_SPLIT_ORDER))):
+        rows = []
+        for name, res in results.items():
+            for fam, by_split in res.items():
+                m = by_split.get(s) if isinstance(by_split, dict) else None
+                if isinstance(m, dict) and (m.get("module_steps") or 0) > 0:
+                    rows.append([name, _SHORT.get(fam, fam)] + [_scaled(m, k, sc, d) for k, _, sc, d in FIGURE3]
+                                + [str(int(m["module_steps"]))])
+        if rows:
+            header = ["Methods", "Family"] + [t for _, t, _, _ in FIGURE3] + ["Steps"]
+            out.append(f"**Figure 3.** Intermediate modules, {SPLIT_TITLES.get(s, s)}: per planning step against the "
+                       f"targets at the decision pose, pooled over the steps; rates in %.\n\n" + _md(header, rows))
+    return "\n\n".join(out)
+
+
 def format_tables(results: dict) -> str:
-    """Markdown of Table 1 (if SynREVERIE results exist) and Table 2 (if SynR2R-CE / SynRxR-CE results exist).
-    results: {row name: {family: {split: metrics}}} (see the module docstring)."""
+    """Markdown of Table 1 (if SynREVERIE results exist), Table 2 (if SynR2R-CE / SynRxR-CE results exist) and
+    Figure 3 (if intermediate-module metrics exist). results: {row name: {family: {split: metrics}}} (see the
+    module docstring)."""
     if not isinstance(results, dict):
         raise ValueError("results must be a dict {row name: {family: {split: metrics}}}")
-    parts = [p for p in (format_table1(results), format_table2(results)) if p]
+    parts = [p for p in (format_table1(results), format_table2(results), format_figure3(results)) if p]
     return "\n\n".join(parts) if parts else "(no results)"
 
 
@@ -131,6 +166,16 @@ def _plain(x: Any) -> Any:
     return x
 
 
+def figure3_rows(results: dict) -> list[dict]:
+    """Figure 3 as JSON rows: {method, family, split, metric: value (rates as fractions), module_steps}."""
+    keys = [k for k, *_ in FIGURE3] + ["module_steps"]
+    return [{"method": name, "family": fam, "split": s, **{k: m.get(k) for k in keys}}
+            for name, res in results.items() if isinstance(res, dict) for fam, by_split in res.items()
+            if isinstance(by_split, dict) for s, m in by_split.items()
+            if isinstance(m, dict) and (m.get("module_steps") or 0) > 0]
+
+
 def results_to_json(results: dict, meta: dict | None = None) -> dict:
-    """JSON-ready {'results': ..., 'meta': ...} (numpy scalars to Python, NaN to null)."""
-    return {"results": _plain(results), "meta": _plain(meta or {})}
+    """JSON-ready {'results': ..., 'figure3': rows of `figure3_rows`, 'meta': ...} (numpy scalars to Python, NaN to
+    null)."""
+    return {"results": _plain(results), "figure3": _plain(figure3_rows(results)), "meta": _plain(meta or {})}

@@ -213,6 +213,63 @@ def test_model_grounding_and_records(runs):
         assert all(allowed[i, n] for i, n in enumerate(nodes))        # the argmax is always a choosable node
 
 
+def test_figure3_matches_numpy_over_the_recorded_steps(runs, prep):
+    """Figure 3 (module metrics computed in the rollout, pooled on the host) against a float64 NumPy computation
+    over the recorded per-step arrays; the ground truth is the targets at the recorded decision poses."""
+    from envs_mjx import targets as T
+    from experiments import module_metrics as MM
+    from p3nav_jax.detection_metrics import bev_map_mar
+    spec = T.target_spec(CFG.model, CFG.data, CFG.env.scene)
+    lookup = jax.jit(lambda h, p: T.batch_targets(prep.tables, h, p, spec))
+    results = {"P3Nav": {}}
+    for fam in FAMS:
+        m, recs = runs[("model", fam)]
+        results["P3Nav"][fam] = {SPLIT: m}
+        st = {k: np.concatenate([r["modules"][k] for r in recs]) for k in recs[0]["modules"]}
+        poses = np.concatenate([r["trace"]["pose"] for r in recs])
+        rows = np.concatenate([np.full(r["planning_steps"], prep.house_rows[r["scene_id"]]) for r in recs])
+        assert st["valid"].all() and len(poses) == m["module_steps"] == sum(r["planning_steps"] for r in recs) > 0
+        tg = jax.tree_util.tree_map(np.asarray, lookup(rows.astype(np.int32), poses.astype(np.float32)))
+        np.testing.assert_array_equal(st["wp_gt_mask"], tg["wp_mask"])
+        np.testing.assert_allclose(st["wp_gt"], tg["wp_pos"], atol=1e-5)
+        np.testing.assert_array_equal(st["gt_cls"][st["gt_mask"]], tg["obj_cls"][tg["obj_mask"]])
+        np.testing.assert_allclose(st["map_gt"], tg["map_latent"], atol=1e-6)
+        # map semantics: mean cosine similarity
+        a, b = st["map_pred"].astype(np.float64), st["map_gt"].astype(np.float64)
+        cos = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        assert m["map_cos"] == pytest.approx(cos.mean(), abs=1e-5) and -1 <= m["map_cos"] <= 1
+        # waypoints: pooled %Open, Chamfer and Hausdorff over the steps where both sets are non-empty
+        pm, gm = st["wp_pred_mask"], st["wp_gt_mask"]
+        assert m["wp_open"] == pytest.approx((st["wp_open"] & pm).sum() / pm.sum(), abs=1e-9)
+        ch, ha = [], []
+        for k in range(len(pm)):
+            if pm[k].any() and gm[k].any():
+                d = np.linalg.norm(st["wp_pred"][k][pm[k]].astype(np.float64)[:, None]
+                                   - st["wp_gt"][k][gm[k]].astype(np.float64)[None], axis=-1)
+                ch.append(0.5 * (d.min(1).mean() + d.min(0).mean()))
+                ha.append(max(d.min(1).max(), d.min(0).max()))
+        assert ch, fam
+        assert m["wp_chamfer"] == pytest.approx(np.mean(ch), abs=1e-5) and m["wp_chamfer"] >= 0
+        assert m["wp_hausdorff"] == pytest.approx(np.mean(ha), abs=1e-5) and m["wp_hausdorff"] >= m["wp_chamfer"]
+        # detection: each step an image, every query a detection
+        det = bev_map_mar(st["det_box"], st["det_score"], st["det_cls"], np.ones(st["det_score"].shape, bool),
+                          st["gt_box"], st["gt_cls"], st["gt_mask"], CFG.model.num_object_classes)
+        assert (m["det_map"], m["det_mar"]) == (det["map"], det["mar"])
+        assert 0 <= m["det_map"] <= 1 and 0 <= m["det_mar"] <= 1
+        assert all(math.isfinite(m[k]) for k in MM.SUMMARY_KEYS)
+        for pol in ("random", "expert"):                               # no modules: no Figure 3 numbers
+            assert "module_steps" not in runs[(pol, fam)][0]
+    md = TB.format_tables(results)
+    t3 = _md_table(md, "**Figure 3.**")
+    assert t3[0][:3] == ["Methods", "Family", "BEV mAP@0.5↑"] and len(t3) == 1 + len(FAMS)
+    r2r = results["P3Nav"]["SynR2R-CE"][SPLIT]
+    assert t3[1][:3] == ["P3Nav", "R2R-CE", f"{100 * r2r['det_map']:.2f}"]
+    assert t3[1][6:] == [f"{r2r['wp_hausdorff']:.3f}", f"{r2r['map_cos']:.3f}", str(r2r["module_steps"])]
+    js = json.loads(json.dumps(TB.results_to_json(results)))
+    assert [(r["family"], r["det_map"]) for r in js["figure3"]] == [
+        (f, pytest.approx(results["P3Nav"][f][SPLIT]["det_map"])) for f in FAMS]
+
+
 def _md_table(md, title):
     """Rows of the Markdown table after the paragraph starting with `title`: list of cell lists."""
     block = md[md.index(title):].split("\n\n")[1]

@@ -50,3 +50,7 @@ class EvalConfig:
     # whole batch). Values between can be worse than both (an episode that waited for the quorum may walk on alone
     # after the rest ended). Results per episode are the same for every value (tested).
     plan_quorum: float = 0.0
+    # the paper's Figure 3 (experiments.module_metrics): per planning step of the model, its detections, waypoint
+    # candidates and map latent against the targets at that pose, in the same compiled rollout; printed as a table
+    # beside Tables 1 and 2 and stored in results.json
+    module_metrics: bool = True
