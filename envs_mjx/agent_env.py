@@ -53,16 +53,54 @@ def external_waypoints(cfg, tables, house, pose) -> tuple[jax.Array, jax.Array]:
     return pos[:, :p], mask[:, :p]
 
 
-def observation(env: NavEnv, state: State, cfg=None, tables=None, house=None) -> Observation:
+def graph_candidates(pose: jax.Array, nav: NavGraph, num: int) -> tuple[jax.Array, jax.Array]:
+    """The navigable neighbours of the viewpoint nearest each pose, as a discrete simulator offers them (R2R's,
+    REVERIE's): pose (B, 3) world x, y, yaw; nav the episodes' graphs -> (B, num, 2) agent frame (x forward,
+    y left), (B, num) bool, nearest first. A viewpoint with more than num neighbours keeps its num nearest
+    (model.num_waypoints candidate slots)."""
+    vp = nav.viewpoints
+    d = jnp.linalg.norm(vp - pose[:, None, :2], axis=-1)                              # (B, V)
+    cur = jnp.argmin(jnp.where(nav.vp_mask, d, jnp.inf), -1)
+    nb = (jnp.take_along_axis(nav.adjacency, cur[:, None, None], 1)[:, 0] & nav.vp_mask
+          & (jnp.arange(vp.shape[1])[None] != cur[:, None]))
+    k = min(num, vp.shape[1])
+    _, idx = jax.lax.top_k(-jnp.where(nb, d, jnp.inf), k)
+    mask = jnp.take_along_axis(nb, idx, 1)
+    rel = jnp.take_along_axis(vp, idx[..., None], 1) - pose[:, None, :2]
+    c, s = jnp.cos(pose[:, 2])[:, None], jnp.sin(pose[:, 2])[:, None]
+    pos = jnp.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    pos = jnp.where(mask[..., None], pos, 0.0)
+    if k < num:
+        pos, mask = jnp.pad(pos, ((0, 0), (0, num - k), (0, 0))), jnp.pad(mask, ((0, 0), (0, num - k)))
+    return pos.astype(jnp.float32), mask
+
+
+def observation(env: NavEnv, state: State, cfg=None, tables=None, house=None, nav: NavGraph | None = None,
+                discrete=None) -> Observation:
     """Batched environment state -> the model's Observation (panorama rendered inside jit); with
-    cfg.model.external_waypoints also the external candidates (needs the target tables and house rows)."""
+    cfg.model.external_waypoints also the external candidates (needs the target tables and house rows); with
+    cfg.env.candidates = 'graph', in discrete mode (discrete: a Python bool or a traced () bool, default
+    env.cfg.mode == 'discrete'), the navigation graph's neighbours of the current viewpoint replace the candidates
+    (`graph_candidates`, needs nav): as external candidates, or through Observation.ext_select."""
     obs = jax.vmap(env.observe)(state)
+    ext = None
     if cfg is not None and cfg.model.external_waypoints:
         if tables is None or house is None:
             raise ValueError("model.external_waypoints needs the target tables and the house row of each episode")
-        ext, ext_mask = external_waypoints(cfg, tables, house, obs.pose)
-        return obs._replace(ext_waypoints=ext, ext_waypoint_mask=ext_mask)
-    return obs
+        ext = external_waypoints(cfg, tables, house, obs.pose)
+        obs = obs._replace(ext_waypoints=ext[0], ext_waypoint_mask=ext[1])
+    disc = env.cfg.mode == "discrete" if discrete is None else discrete
+    if cfg is None or getattr(cfg.env, "candidates", "predicted") != "graph" or disc is False:
+        return obs
+    if nav is None:
+        raise ValueError("env.candidates=graph needs the episodes' navigation graphs (nav) in discrete mode")
+    b = obs.pose.shape[0]
+    sel = jnp.broadcast_to(jnp.asarray(disc, bool), (b,))
+    g, gm = graph_candidates(obs.pose, nav, cfg.model.num_waypoints)
+    if ext is not None:           # the external source's candidates, replaced by the graph's in discrete mode
+        return obs._replace(ext_waypoints=jnp.where(sel[:, None, None], g, ext[0]),
+                            ext_waypoint_mask=jnp.where(sel[:, None], gm, ext[1]))
+    return obs._replace(ext_waypoints=g, ext_waypoint_mask=gm, ext_select=sel)
 
 
 def decision_hops(path: jax.Array, stop: jax.Array, node_pos: jax.Array, max_hops: int):

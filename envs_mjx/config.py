@@ -91,6 +91,11 @@ class EnvConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     mode: Literal["continuous", "discrete"] = "continuous"
+    # candidates offered to the planner in discrete mode: the model's predicted waypoints (snapped to graph
+    # neighbours when executed), or the navigation graph's neighbours of the current viewpoint, as the discrete
+    # benchmarks' simulator provides them (R2R, RxR, REVERIE; envs_mjx.agent_env.graph_candidates). Continuous
+    # mode always uses the predicted ones; pretraining (replayed reference paths) keeps the predicted ones too
+    candidates: Literal["predicted", "graph"] = "predicted"
     # mjx: the capsule is a MuJoCo body stepped by mjx.step; kinematic: it slides along obstacles by geometric
     # push-out (envs_mjx.kinematic), as VLN-CE's navmesh agent does
     physics: Literal["mjx", "kinematic"] = "mjx"

@@ -11,16 +11,31 @@ import numpy as np
 
 from envs_mjx.env import EpisodeArrays
 
-__all__ = ["FAMILIES", "FAMILY_ALIASES", "DISCRETE_FAMILIES", "TABLE_METRICS", "canonical_family", "step_limit",
+__all__ = ["FAMILIES", "FAMILY_ALIASES", "DISCRETE_FAMILIES", "DISCRETE_NAMES", "is_discrete", "result_family",
+           "TABLE_METRICS", "canonical_family", "step_limit",
            "HostEpisode", "Sizes", "round_up", "EvalBatch", "stack_batch", "family_metrics"]
 
 FAMILIES = ("SynR2R-CE", "SynRxR-CE", "SynREVERIE")
 FAMILY_ALIASES = {"r2r": "SynR2R-CE", "rxr": "SynRxR-CE", "reverie": "SynREVERIE"}
 DISCRETE_FAMILIES = ("SynREVERIE",)
+# eval.discrete = 'all' (the appendix's discrete benchmarks): the CE families run on the navigation graph, and their
+# results are labelled by these names (discrete R2R / RxR) so that they never mix with the continuous ones
+DISCRETE_NAMES = {"SynR2R-CE": "SynR2R", "SynRxR-CE": "SynRxR"}
 # metrics each family reports (paper Tables 1 and 2), all as per-episode values
 TABLE_METRICS = {"SynR2R-CE": ("ne", "osr", "sr", "spl", "ndtw", "sdtw"),
                  "SynRxR-CE": ("ne", "osr", "sr", "spl", "ndtw", "sdtw"),
                  "SynREVERIE": ("sr", "spl", "rgs", "rgspl")}
+
+
+def is_discrete(cfg, family: str) -> bool:
+    """Whether evaluation runs the family on the navigation graph: SynREVERIE always, the CE families with
+    eval.discrete = 'all'."""
+    return family in DISCRETE_FAMILIES or getattr(cfg.eval, "discrete", "reverie") == "all"
+
+
+def result_family(cfg, family: str) -> str:
+    """The family's name in the results (tables, files): DISCRETE_NAMES for a CE family run discrete."""
+    return DISCRETE_NAMES[family] if family not in DISCRETE_FAMILIES and is_discrete(cfg, family) else family
 
 
 def canonical_family(family: str) -> str:

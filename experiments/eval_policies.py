@@ -88,7 +88,8 @@ class Policies:
 
     # --------------------------------------------------------------------------------------------- model
     def model(self, params, ps: PolicyState, st: State, batch: EvalBatch, tables, keys, t, discrete):
-        obs = agent_env.observation(self.env, st, self.cfg, tables, batch.house)
+        nav = agent_env.NavGraph(viewpoints=batch.viewpoints, vp_mask=batch.vp_mask, adjacency=batch.adjacency)
+        obs = agent_env.observation(self.env, st, self.cfg, tables, batch.house, nav=nav, discrete=discrete)
         agent, out = M.agent_step(params, ps.agent, obs, ps.text, self.cfg.model)
         hops, mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, self.spec.max_hops)
         pred = ground_objects(out.obj_world, out.og_logits, batch, self.spec.grounding_radius)

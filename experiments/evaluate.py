@@ -429,6 +429,7 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
     """Every (policy, family) of one split through ONE compiled program (`sizes`: see prepare; `prepared`: a
     `prepare(...)` of this split to use instead of making one, e.g. when the caller draws pictures after).
     -> (results {row name: {family: {split: metrics}}} for `format_tables`, records {(row, family): records});
+    family: `eval_data.result_family` (SynR2R / SynRxR for the CE families with eval.discrete = 'all');
     row name = name_of(policy) (default: 'P3Nav' for the model, the policy name otherwise)."""
     prep = prepared or prepare(cfg, split, root, max_episodes, record, sizes=sizes)
     name_of = name_of or (lambda p: "P3Nav" if p == "model" else p)
@@ -441,8 +442,9 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
                 continue
             m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
                                      progress=progress, prepared=prep)
-            results.setdefault(row, {}).setdefault(fam, {})[split] = m
-            records[(row, fam)] = recs
+            label = D.result_family(cfg, fam)          # discrete R2R / RxR under names of their own
+            results.setdefault(row, {}).setdefault(label, {})[split] = m
+            records[(row, label)] = recs
     return results, records
 
 

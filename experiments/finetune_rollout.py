@@ -95,7 +95,7 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
         state, agent = carry
         k_pl, k_act = jax.random.split(k)
         active = ~state.done
-        obs = agent_env.observation(env, state, cfg, tables, house)
+        obs = agent_env.observation(env, state, cfg, tables, house, nav=nav)
         feats = jax.lax.stop_gradient(model_lib.perceive(params, obs, mcfg))
         agent, out = plan_step(planner_params, agent, feats, obs.pose, text, k_pl)
         s_final = out.scores.s_final

@@ -269,7 +269,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
             t, pose, ok, k = xs
             state = jax.vmap(env.teleport)(state, pose[:, :2], pose[:, 2])
-            obs = agent_env.observation(env, state, cfg, tables, extras.house)
+            obs = agent_env.observation(env, state, cfg, tables, extras.house, discrete=False)   # predicted cands
             agent, out = step_fn(params, agent, obs, text, k)
             f = out.features
             targets = Targets(**batch_targets(tables, extras.house, obs.pose, spec))
@@ -302,7 +302,8 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         pk = pack_indices(valid, pack_size(b, tcfg.pretrain_max_steps, lp))
         state = packed_states(env, episode, pk.episode, poses.reshape(-1, 3)[pk.src], k_reset)
         house = extras.house[pk.episode]
-        obs = parallel.shard_batch(agent_env.observation(env, state, cfg, tables, house), mesh)
+        # pretraining replays reference paths with the predicted candidates (env.candidates applies from fine-tuning)
+        obs = parallel.shard_batch(agent_env.observation(env, state, cfg, tables, house, discrete=False), mesh)
         keys = jax.random.split(k_loop, tcfg.pretrain_max_steps)             # the scan layout's step keys
         k_perceive, k_og = jax.random.split(jax.random.fold_in(k_loop, tcfg.pretrain_max_steps))
         feats = perceive_packed(params, obs, k_perceive)

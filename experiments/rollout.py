@@ -56,7 +56,7 @@ from envs_mjx.navgraph import geodesic_lookup
 from p3nav_jax import metrics as MT
 from p3nav_jax import model as M
 
-from .eval_data import DISCRETE_FAMILIES, FAMILIES, EvalBatch, HostEpisode, Sizes, stack_batch, step_limit
+from .eval_data import FAMILIES, EvalBatch, is_discrete, HostEpisode, Sizes, stack_batch, step_limit
 from .eval_policies import POLICIES, POLICY_ID, Policies, PolicyState, nearest_viewpoint
 
 __all__ = ["RolloutSpec", "RolloutOutput", "eval_env_config", "rollout_spec", "rollout_fn", "run_batches"]
@@ -362,7 +362,7 @@ def run_batches(cfg, params, episodes: list[HostEpisode], policy: str, spec: Rol
         ids, mask = tokenize([e.instruction for e in chunk], sizes.token_len)
         batch = stack_batch(chunk, ids, mask, sizes, bs)
         log.begin(spec.log_steps and log_steps)
-        res = fn(params, batch, tables, POLICY_ID[policy], fam in DISCRETE_FAMILIES, limit, jax.random.fold_in(key, i),
+        res = fn(params, batch, tables, POLICY_ID[policy], is_discrete(cfg, fam), limit, jax.random.fold_in(key, i),
                  quorum)
         out.append((chunk, jax.tree_util.tree_map(np.asarray, res)))
         if spec.log_steps and log_steps:

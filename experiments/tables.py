@@ -6,6 +6,7 @@ them: rates in [0, 1] (printed x 100 as the paper does), NE in metres, optional 
 
 - Table 1 (SynREVERIE, paper Table 1): per split (Validation Unseen, Test Unseen, ...) SR, SPL, RGS, RGSPL.
 - Table 2 (paper Table 2): per split, SynR2R-CE NE, OSR, SR, SPL | SynRxR-CE NE, SR, SPL, nDTW, SDTW.
+- Appendix (`format_discrete`): SynR2R and SynRxR in discrete mode (eval.discrete = 'all'), Table 2's columns.
 - Figure 3 (`format_figure3`, the paper's intermediate-module metrics as a table): per split, one row per model row
   and family: BEV detection mAP / mAR at IoU 0.5, waypoint %Open, Chamfer and Hausdorff (metres), cosine
   similarity of the map semantics, and the number of planning steps they pool (`experiments.module_metrics`).
@@ -21,7 +22,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-__all__ = ["format_tables", "format_table1", "format_table2", "format_figure3", "format_ablation", "results_to_json",
+__all__ = ["format_tables", "format_table1", "format_table2", "format_discrete", "format_figure3", "format_ablation", "results_to_json",
            "cell", "SPLIT_TITLES", "ABLATION_COLUMNS", "FIGURE3"]
 
 SPLIT_TITLES = {"val_unseen": "Validation Unseen", "test_unseen": "Test Unseen", "val_seen": "Validation Seen",
@@ -30,9 +31,10 @@ _SPLIT_ORDER = ("val_seen", "val_unseen", "test_unseen", "train")
 _NAMES = {"sr": "SR", "spl": "SPL", "rgs": "RGS", "rgspl": "RGSPL", "ne": "NE", "osr": "OSR", "ndtw": "nDTW",
           "sdtw": "SDTW"}
 _LOWER_BETTER = {"ne"}
-_SHORT = {"SynREVERIE": "REVERIE", "SynR2R-CE": "R2R-CE", "SynRxR-CE": "RxR-CE"}
+_SHORT = {"SynREVERIE": "REVERIE", "SynR2R-CE": "R2R-CE", "SynRxR-CE": "RxR-CE", "SynR2R": "R2R", "SynRxR": "RxR"}
 TABLE1 = ("sr", "spl", "rgs", "rgspl")
 TABLE2 = (("SynR2R-CE", ("ne", "osr", "sr", "spl")), ("SynRxR-CE", ("ne", "sr", "spl", "ndtw", "sdtw")))
+TABLE_DISCRETE = (("SynR2R", ("ne", "osr", "sr", "spl")), ("SynRxR", ("ne", "sr", "spl", "ndtw", "sdtw")))
 # Figure 3: (metric key, title, scale, digits)
 FIGURE3 = (("det_map", "BEV mAP@0.5↑", 100.0, 2), ("det_mar", "BEV mAR@0.5↑", 100.0, 2),
            ("wp_open", "Waypoint %Open↑", 100.0, 2), ("wp_chamfer", "Chamfer↓ (m)", 1.0, 3),
@@ -89,8 +91,10 @@ def format_table1(results: dict) -> str:
             f"episodes: {eps}.\n\n" + _md(header, rows))
 
 
-def format_table2(results: dict) -> str:
-    """SynR2R-CE and SynRxR-CE in the layout of the paper's Table 2, one table per split present."""
+def format_table2(results: dict, layout=TABLE2, title: str | None = None) -> str:
+    """SynR2R-CE and SynRxR-CE in the layout of the paper's Table 2, one table per split present (layout / title:
+    the same for the appendix's discrete SynR2R / SynRxR, `format_discrete`)."""
+    TABLE2 = layout
     fams = [f for f, _ in TABLE2]
     splits = [s for s in _SPLIT_ORDER if any(s in res.get(f, {}) for res in results.values() for f in fams)]
     out = []
@@ -100,9 +104,16 @@ def format_table2(results: dict) -> str:
                 for name, res in results.items() if any(s in res.get(f, {}) for f in fams)]
         eps = ", ".join(f"{_SHORT[f]} {_count(results, f, s)}" for f in fams
                         if any(s in res.get(f, {}) for res in results.values()))
-        out.append(f"**Table 2.** SynR2R-CE and SynRxR-CE, {SPLIT_TITLES.get(s, s)}. NE in metres, rates in %, "
+        head = title or "**Table 2.** SynR2R-CE and SynRxR-CE"
+        out.append(f"{head}, {SPLIT_TITLES.get(s, s)}. NE in metres, rates in %, "
                    f"95 % bootstrap intervals over episodes in brackets; episodes: {eps}.\n\n" + _md(header, rows))
     return "\n\n".join(out)
+
+
+def format_discrete(results: dict) -> str:
+    """The appendix's discrete benchmarks: SynR2R and SynRxR run on the navigation graph (eval.discrete = 'all';
+    the candidates are the graph's neighbours with env.candidates = graph), in Table 2's layout."""
+    return format_table2(results, TABLE_DISCRETE, "**Appendix table.** SynR2R and SynRxR (discrete)")
 
 
 def _scaled(metrics: dict, key: str, scale: float, digits: int) -> str:
@@ -138,7 +149,8 @@ def format_tables(results: dict) -> str:
     module docstring)."""
     if not isinstance(results, dict):
         raise ValueError("results must be a dict {row name: {family: {split: metrics}}}")
-    parts = [p for p in (format_table1(results), format_table2(results), format_figure3(results)) if p]
+    parts = [p for p in (format_table1(results), format_table2(results), format_discrete(results),
+                         format_figure3(results)) if p]
     return "\n\n".join(parts) if parts else "(no results)"
 
 

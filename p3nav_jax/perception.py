@@ -136,6 +136,13 @@ def perceive_and_predict(params: Params, obs: Observation, cfg: ModelConfig, *, 
     if cfg.external_waypoints:
         cand_pos, cand_mask = _external_candidates(obs, b, cfg)
         cand_score = jnp.zeros((b, p))
+    elif getattr(obs, "ext_select", None) is not None:
+        # per row: a discrete simulator's candidates (the graph's neighbours) instead of the predicted ones
+        ext_pos, ext_mask = _external_candidates(obs, b, cfg)
+        sel = jnp.asarray(obs.ext_select, bool).reshape(b, 1)
+        cand_pos = jnp.where(sel[..., None], ext_pos, cand_pos)
+        cand_mask = jnp.where(sel, ext_mask, cand_mask)
+        cand_score = jnp.where(sel, 0.0, cand_score)
 
     if cfg.use_scene_decoder:
         scene, scene_latent = scene_decoder(params["scene_decoder"], mapf, cand_pos, cand_mask, cfg, key=ks[4],

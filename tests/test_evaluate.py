@@ -270,6 +270,29 @@ def test_figure3_matches_numpy_over_the_recorded_steps(runs, prep):
         (f, pytest.approx(results["P3Nav"][f][SPLIT]["det_map"])) for f in FAMS]
 
 
+def test_discrete_r2r_rxr_on_the_graph(prep, params):
+    """eval.discrete=all (the appendix's discrete benchmarks) runs SynR2R / SynRxR on the navigation graph through
+    the same compiled program: the expert succeeds on every episode, every pose is a viewpoint and every move an
+    edge of the graph, and the results print as the appendix table."""
+    cfg = apply_overrides(CFG, ["eval.discrete=all"])
+    assert R.rollout_fn(cfg, prep.spec) is R.rollout_fn(CFG, prep.spec)           # no second program
+    results, records = EV.evaluate(cfg, params, SPLIT, ("r2r", "rxr"), ("expert",), record=True, prepared=prep)
+    assert set(results["expert"]) == {"SynR2R", "SynRxR"}
+    for fam, label in (("SynR2R-CE", "SynR2R"), ("SynRxR-CE", "SynRxR")):
+        assert results["expert"][label][SPLIT]["sr"] == 1.0
+        eps = {e.episode_id: e for e in EV._family_episodes(cfg, prep, fam)}
+        for r in records[("expert", label)]:
+            e = eps[r["episode_id"]]
+            d = np.linalg.norm(r["path"][:, None, :2] - e.viewpoints[None], axis=-1)
+            d[:, ~e.vp_mask] = np.inf
+            at = d.argmin(1)
+            assert (d.min(1) < 1e-3).all()                                          # always on a viewpoint
+            moves = [(a, b) for a, b in zip(at[:-1], at[1:]) if a != b]
+            assert moves and all(e.adjacency[a, b] for a, b in moves)               # along graph edges
+    rows = _md_table(TB.format_tables(results), "**Appendix table.**")
+    assert rows[0][1:5] == ["R2R NE↓", "R2R OSR↑", "R2R SR↑", "R2R SPL↑"] and rows[1][3].startswith("100.00")
+
+
 def _md_table(md, title):
     """Rows of the Markdown table after the paragraph starting with `title`: list of cell lists."""
     block = md[md.index(title):].split("\n\n")[1]

@@ -7,6 +7,7 @@ R2R, 25 for RxR; REVERIE as R2R), VLN-CE's 500 low-level actions per episode (`e
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -54,3 +55,7 @@ class EvalConfig:
     # candidates and map latent against the targets at that pose, in the same compiled rollout; printed as a table
     # beside Tables 1 and 2 and stored in results.json
     module_metrics: bool = True
+    # which families run on the navigation graph (teleporting between viewpoints): 'reverie' (the paper's main
+    # tables: SynREVERIE discrete, SynR2R-CE / SynRxR-CE continuous) or 'all' (the appendix's discrete R2R / RxR,
+    # reported as SynR2R / SynRxR; with env.candidates=graph the planner gets the graph's neighbours as candidates)
+    discrete: Literal["reverie", "all"] = "reverie"
