@@ -39,10 +39,11 @@ class NavGraph(NamedTuple):
 
 
 def external_waypoints(cfg, tables, house, pose) -> tuple[jax.Array, jax.Array]:
-    """Candidates from outside the model (configs with model.external_waypoints: the ablations without the
-    waypoint decoder): the dataset's ground-truth waypoints at the pose (`targets.waypoint_targets`, navigable
-    viewpoints within 3.25 m in a straight line), standing in for the separately trained waypoint predictor the
-    paper's Base model uses; the nearest num_waypoints. tables: HouseTables; house (B,) rows; pose (B, 3)
+    """Oracle candidates from outside the model (model.external_waypoints without a trained predictor: the
+    ablation rows labelled "oracle waypoints"): the dataset's ground-truth waypoints at the pose
+    (`targets.waypoint_targets`, navigable viewpoints within 3.25 m in a straight line), the nearest
+    num_waypoints; the paper's Base model uses a separately trained predictor instead
+    (`experiments.train_waypoints`, train.waypoint_predictor). tables: HouseTables; house (B,) rows; pose (B, 3)
     -> (B, P, 2) agent frame, (B, P) bool."""
     spec = target_spec(cfg.model, cfg.data, cfg.env.scene)
     p = cfg.model.num_waypoints
@@ -76,18 +77,23 @@ def graph_candidates(pose: jax.Array, nav: NavGraph, num: int) -> tuple[jax.Arra
 
 
 def observation(env: NavEnv, state: State, cfg=None, tables=None, house=None, nav: NavGraph | None = None,
-                discrete=None) -> Observation:
+                discrete=None, external=None) -> Observation:
     """Batched environment state -> the model's Observation (panorama rendered inside jit); with
-    cfg.model.external_waypoints also the external candidates (needs the target tables and house rows); with
+    cfg.model.external_waypoints also the external candidates: external(obs) -> ((B, P, 2), (B, P)) when given
+    (a trained waypoint predictor, `experiments.train_waypoints.external_source`), else the dataset's ground truth
+    (`external_waypoints`: needs the target tables and house rows, the "oracle waypoints"); with
     cfg.env.candidates = 'graph', in discrete mode (discrete: a Python bool or a traced () bool, default
     env.cfg.mode == 'discrete'), the navigation graph's neighbours of the current viewpoint replace the candidates
     (`graph_candidates`, needs nav): as external candidates, or through Observation.ext_select."""
     obs = jax.vmap(env.observe)(state)
     ext = None
     if cfg is not None and cfg.model.external_waypoints:
-        if tables is None or house is None:
+        if external is not None:
+            ext = external(obs)
+        elif tables is None or house is None:
             raise ValueError("model.external_waypoints needs the target tables and the house row of each episode")
-        ext = external_waypoints(cfg, tables, house, obs.pose)
+        else:
+            ext = external_waypoints(cfg, tables, house, obs.pose)
         obs = obs._replace(ext_waypoints=ext[0], ext_waypoint_mask=ext[1])
     disc = env.cfg.mode == "discrete" if discrete is None else discrete
     if cfg is None or getattr(cfg.env, "candidates", "predicted") != "graph" or disc is False:

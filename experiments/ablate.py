@@ -15,13 +15,17 @@ intervals are 95 % two-level percentile bootstraps (resample seeds, then episode
 they reflect both training-seed and episode variation; with one seed this is the plain bootstrap over episodes.
 
 Variants (paper Tables 4-7):
-- intermediate: Base Model (no object, map, waypoint or scene decoder; candidates from the external waypoint
-  source, as the paper uses an external predictor whenever the waypoint decoder is ablated), w/o Object Decoder,
-  w/o Map Decoder, w/o Waypoint Decoder (external waypoints), w/o Scene Decoder, Full Model.
+- intermediate: Base Model (no object, map, waypoint or scene decoder), w/o Object Decoder, w/o Map Decoder,
+  w/o Waypoint Decoder, w/o Scene Decoder, Full Model. The two rows without the waypoint decoder take their
+  candidates from a separately trained, frozen BridgeGap-style predictor (`experiments.train_waypoints`, trained
+  once per family before the variants, train.waypoint_predictor), as the paper's Base model does; the same two
+  rows with the dataset's ground-truth waypoints follow, labelled "(oracle waypoints)" (an upper bound, not the
+  paper's setting).
 - bev_scale: BEV 11 x 11, 15 x 15, 21 x 21 cells of 0.5 m.
 - design: Modular (decoded symbols re-encoded, stop_gradient) vs End-to-End.
 - map_target: map-semantics ground truth from the semantic map (V_m) or template text (T); the paper's VLM
-  variants (V_e, V_i) need a VLM and are not reproduced.
+  variants (V_e, V_i) need a VLM: plug one in as `--set data.map_target=package.module:NAME`
+  (`experiments.map_semantics`).
 Outputs in --out/{table}: table.md, results.json (per variant, family and seed: the metrics and the checkpoint).
 """
 from __future__ import annotations
@@ -40,7 +44,7 @@ from .configs import Config, derive, get_config, to_dict
 from .eval_data import FAMILIES, TABLE_METRICS, canonical_family
 from .tables import format_ablation, results_to_json
 
-__all__ = ["TABLES", "variants", "family_config", "seed_config", "data_name", "two_level_bootstrap", "summarise",
+__all__ = ["TABLES", "PREDICTOR", "variants", "family_config", "seed_config", "data_name", "two_level_bootstrap", "summarise",
            "run_ablation", "resolve_train_fn", "main"]
 
 TABLES = {
@@ -51,18 +55,26 @@ TABLES = {
 }
 
 
+# train.waypoint_predictor of the variants that use the trained predictor; run_ablation puts the path there
+PREDICTOR = "@waypoint-predictor"
+
+
 def variants(table: str, base: Config) -> list[tuple[str, Config]]:
     """[(row name, config)] of one ablation table, each derived from `base` by changing fields."""
     if table == "intermediate":
         off = dict(use_object_decoder=False, use_map_decoder=False, use_waypoint_decoder=False,
                    use_scene_decoder=False, external_waypoints=True)
-        return [("Base Model", derive(base, f"{base.name}-base", model=off)),
+        no_wp = dict(use_waypoint_decoder=False, external_waypoints=True)
+        pred = dict(waypoint_predictor=PREDICTOR)
+        return [("Base Model", derive(base, f"{base.name}-base", model=off, train=pred)),
                 ("w/o Object Decoder", derive(base, f"{base.name}-no-object", model=dict(use_object_decoder=False))),
                 ("w/o Map Decoder", derive(base, f"{base.name}-no-map", model=dict(use_map_decoder=False))),
-                ("w/o Waypoint Decoder", derive(base, f"{base.name}-no-waypoint",
-                                                model=dict(use_waypoint_decoder=False, external_waypoints=True))),
+                ("w/o Waypoint Decoder", derive(base, f"{base.name}-no-waypoint", model=no_wp, train=pred)),
                 ("w/o Scene Decoder", derive(base, f"{base.name}-no-scene", model=dict(use_scene_decoder=False))),
-                ("Full Model", derive(base, f"{base.name}-full"))]
+                ("Full Model", derive(base, f"{base.name}-full")),
+                ("Base Model (oracle waypoints)", derive(base, f"{base.name}-base-oracle", model=off)),
+                ("w/o Waypoint Decoder (oracle waypoints)", derive(base, f"{base.name}-no-waypoint-oracle",
+                                                                   model=no_wp))]
     if table == "bev_scale":
         return [(f"{s} × {s}", derive(base, f"{base.name}-bev{s}", model=dict(bev_size=s))) for s in (11, 15, 21)]
     if table == "design":
@@ -152,13 +164,29 @@ def _default_eval(cfg, checkpoint, split, family):
     return {k: np.array([r["metrics"][k] for r in records]) for k in TABLE_METRICS[canonical_family(family)]}
 
 
+def _default_predictor(cfg, out_dir):
+    """The waypoint predictor of cfg's family (experiments.train_waypoints), trained once: an existing checkpoint
+    in out_dir is reused."""
+    from p3nav_jax.checkpoint import latest_intact_checkpoint
+
+    from .build_dataset import build
+    from .train_waypoints import train_predictor
+    found = latest_intact_checkpoint(out_dir) if Path(out_dir).is_dir() else None
+    if found is not None:
+        return found
+    build(cfg, out_root=cfg.train.data_root, progress=False, rebuild_stale=False)
+    return train_predictor(cfg, out_dir)
+
+
 def run_ablation(table: str, base: Config, seeds: int = 1, families=FAMILIES, out_dir="runs/ablate",
                  split: str = "val_unseen", train_fn: Callable | None = None, eval_fn: Callable | None = None,
-                 n_boot: int = 1000, log=print) -> tuple[dict, str]:
+                 n_boot: int = 1000, log=print, predictor_fn: Callable | None = None) -> tuple[dict, str]:
     """Train and evaluate every variant of `table` for `seeds` seeds and the given families.
 
     train_fn(cfg, out_dir) -> checkpoint path (default: experiments.train.run_training);
-    eval_fn(cfg, checkpoint, split, family) -> {metric: (n,) per-episode values} (default: evaluate_split).
+    eval_fn(cfg, checkpoint, split, family) -> {metric: (n,) per-episode values} (default: evaluate_split);
+    predictor_fn(cfg, out_dir) -> waypoint predictor checkpoint path, called once per family for the variants
+    with train.waypoint_predictor = PREDICTOR (default: experiments.train_waypoints, on the base config).
     -> (rows {variant: {family: summary}}, Markdown table); writes table.md and results.json under out_dir/table."""
     if seeds < 1:
         raise ValueError(f"seeds = {seeds}: expected >= 1")
@@ -167,13 +195,22 @@ def run_ablation(table: str, base: Config, seeds: int = 1, families=FAMILIES, ou
     fams = [canonical_family(f) for f in families]
     train_fn = train_fn or resolve_train_fn()
     eval_fn = eval_fn or _default_eval
+    predictor_fn = predictor_fn or _default_predictor
     root = Path(out_dir) / table
-    rows, raw = {}, {}
+    rows, raw, predictors = {}, {}, {}
     for name, vcfg in vs:
         for fam in fams:
             per_seed = []
+            fcfg = vcfg
+            if vcfg.train.waypoint_predictor == PREDICTOR:
+                if fam not in predictors:     # one predictor per family, on the base's data and seed
+                    predictors[fam] = str(predictor_fn(data_name(family_config(base, fam), base),
+                                                       str(root / "waypoint-predictor" / _slug(fam))))
+                    log(f"[{table}] waypoint predictor / {fam}: {predictors[fam]}")
+                fcfg = dataclasses.replace(vcfg, train=dataclasses.replace(vcfg.train,
+                                                                           waypoint_predictor=predictors[fam]))
             for s in range(seeds):
-                cfg = data_name(seed_config(family_config(vcfg, fam), base.seed + s), base)
+                cfg = data_name(seed_config(family_config(fcfg, fam), base.seed + s), base)
                 run_dir = root / _slug(name) / _slug(fam) / f"seed{s}"
                 t0 = time.time()
                 ckpt = train_fn(cfg, str(run_dir))

@@ -25,6 +25,7 @@ from envs_mjx.env import NavEnv, State, wrap_angle
 from p3nav_jax import model as M
 
 from . import module_metrics
+from .train_waypoints import external_source
 from .eval_data import EvalBatch
 
 __all__ = ["POLICIES", "POLICY_ID", "PolicyState", "Action", "Policies", "nearest_viewpoint", "ground_objects"]
@@ -89,7 +90,8 @@ class Policies:
     # --------------------------------------------------------------------------------------------- model
     def model(self, params, ps: PolicyState, st: State, batch: EvalBatch, tables, keys, t, discrete):
         nav = agent_env.NavGraph(viewpoints=batch.viewpoints, vp_mask=batch.vp_mask, adjacency=batch.adjacency)
-        obs = agent_env.observation(self.env, st, self.cfg, tables, batch.house, nav=nav, discrete=discrete)
+        obs = agent_env.observation(self.env, st, self.cfg, tables, batch.house, nav=nav, discrete=discrete,
+                                    external=external_source(params, self.cfg))
         agent, out = M.agent_step(params, ps.agent, obs, ps.text, self.cfg.model)
         hops, mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, self.spec.max_hops)
         pred = ground_objects(out.obj_world, out.og_logits, batch, self.spec.grounding_radius)

@@ -215,6 +215,9 @@ def baseline_params(cfg):
     """Parameters of the model branch for baseline runs (never executed by them): zeros of the right shapes,
     no text-encoder weights read."""
     shapes = M.param_shapes(cfg.model)
+    if cfg.model.external_waypoints and cfg.train.waypoint_predictor:      # the model's tree, predictor included
+        from .train_waypoints import predictor_shapes
+        shapes = {**shapes, "waypoint_predictor": predictor_shapes(cfg)}
     return jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
 
 
@@ -231,6 +234,13 @@ def load_params(cfg, checkpoint) -> tuple[Any, dict]:
                                     f"this folder")
         checkpoint = found
     ck = load_checkpoint(checkpoint, expected_config=to_dict(cfg), compare=("model",))
+    if "waypoint_predictor" in ck["params"]:        # a Base-row model: its frozen predictor's architecture too
+        from p3nav_jax.checkpoint import CheckpointError, config_differences
+        from .train_waypoints import ARCHITECTURE
+        diffs = config_differences(ck["config"], to_dict(cfg), compare=ARCHITECTURE)
+        if diffs:
+            raise CheckpointError(f"{ck['path']}: its waypoint predictor was built with other settings: "
+                                  + "; ".join(diffs))
     return ck["params"], {"path": ck["path"], "step": ck["step"], "config": ck["config"]}
 
 

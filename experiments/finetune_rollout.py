@@ -30,6 +30,7 @@ from envs_mjx.env import EpisodeArrays, NavEnv
 from envs_mjx.expert import expert_node
 from p3nav_jax import model as model_lib
 from p3nav_jax.layers import cast_kernels
+from .train_waypoints import external_source
 
 __all__ = ["node_ce", "RolloutOut", "finetune_rollout"]
 
@@ -95,7 +96,7 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
         state, agent = carry
         k_pl, k_act = jax.random.split(k)
         active = ~state.done
-        obs = agent_env.observation(env, state, cfg, tables, house, nav=nav)
+        obs = agent_env.observation(env, state, cfg, tables, house, nav=nav, external=external_source(params, cfg))
         feats = jax.lax.stop_gradient(model_lib.perceive(params, obs, mcfg))
         agent, out = plan_step(planner_params, agent, feats, obs.pose, text, k_pl)
         s_final = out.scores.s_final

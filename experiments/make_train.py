@@ -69,6 +69,7 @@ from .fault_injection import FINETUNE_TERMS, INTERMEDIATE_TERMS, PRETRAIN_TERMS,
 from .finetune_rollout import finetune_rollout
 from .pose_packing import pack_indices, pack_size, packed_states
 from .train_data import TrainData, episode_batch
+from .train_waypoints import external_source, load_predictor
 
 __all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "compiled_steps", "program_config",
            "pretrain_optim", "finetune_optim", "ground_truth_poses", "og_target", "per_example_intermediate",
@@ -207,16 +208,21 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             parallel.check_batch_divisible(b, mesh, what)
     def masks_for(params):
         stage1 = trainable_mask(params, include=[".".join(p) for p in PERCEPTION_MODULES])
-        stage2 = trainable_mask(params)
+        # a trained waypoint predictor (train.waypoint_predictor) stays frozen: no update, no weight decay
+        stage2 = trainable_mask(params, exclude=("waypoint_predictor",) if "waypoint_predictor" in params else ())
         ft = trainable_mask(params, include=("planner",))
         return stage1, stage2, ft
 
     p_optim, f_optim = pretrain_optim(cfg), finetune_optim(cfg)
+    # the frozen candidate source of the Base / w/o Waypoint Decoder rows, read once on the host
+    predictor = load_predictor(cfg, tcfg.waypoint_predictor) if tcfg.waypoint_predictor else None
 
     # ------------------------------------------------------------------------------------ init
     def init(key):
         k_params, k_state = jax.random.split(key)
         params = model_lib.init(k_params, mcfg, text_params=text_params)
+        if predictor is not None:
+            params = {**params, "waypoint_predictor": jax.tree_util.tree_map(jnp.asarray, predictor)}
         return {"params": params, "opt": adamw_init(params), "key": k_state}
 
     def finetune_init(params, key):
@@ -269,7 +275,8 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             state, agent, bev_pick, og_last, objw_last, objl_last, inter_sum, sap_sum, sap_n = carry
             t, pose, ok, k = xs
             state = jax.vmap(env.teleport)(state, pose[:, :2], pose[:, 2])
-            obs = agent_env.observation(env, state, cfg, tables, extras.house, discrete=False)   # predicted cands
+            obs = agent_env.observation(env, state, cfg, tables, extras.house, discrete=False,   # predicted cands
+                                        external=external_source(params, cfg))
             agent, out = step_fn(params, agent, obs, text, k)
             f = out.features
             targets = Targets(**batch_targets(tables, extras.house, obs.pose, spec))
@@ -303,7 +310,8 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         state = packed_states(env, episode, pk.episode, poses.reshape(-1, 3)[pk.src], k_reset)
         house = extras.house[pk.episode]
         # pretraining replays reference paths with the predicted candidates (env.candidates applies from fine-tuning)
-        obs = parallel.shard_batch(agent_env.observation(env, state, cfg, tables, house, discrete=False), mesh)
+        obs = parallel.shard_batch(agent_env.observation(env, state, cfg, tables, house, discrete=False,
+                                                         external=external_source(params, cfg)), mesh)
         keys = jax.random.split(k_loop, tcfg.pretrain_max_steps)             # the scan layout's step keys
         k_perceive, k_og = jax.random.split(jax.random.fold_in(k_loop, tcfg.pretrain_max_steps))
         feats = perceive_packed(params, obs, k_perceive)

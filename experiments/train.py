@@ -261,6 +261,9 @@ def check_run_inputs(cfg, out: Path, resume: bool, evaluate: bool, log=print) ->
     except ValueError as e:
         raise ConfigError(str(e)) from None
     check_output_dir(out)
+    if cfg.train.waypoint_predictor:    # the frozen predictor is read (and checked) before the dataset is built
+        from .train_waypoints import load_predictor
+        load_predictor(cfg, cfg.train.waypoint_predictor)
     existing = list_checkpoints(out / "checkpoints")
     if existing and not resume:
         raise FileExistsError(f"{out} already holds checkpoints ({existing[-1][1]}): pass --resume to continue that "

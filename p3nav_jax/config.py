@@ -104,6 +104,23 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class PredictorConfig:
+    """A BridgeGap-style waypoint predictor (`p3nav_jax.waypoint_predictor`): its own small network over the RGB-D
+    panorama, trained on the waypoint heatmap targets (`experiments.train_waypoints`) and frozen, the candidate
+    source of the rows without the waypoint decoder (train.waypoint_predictor)."""
+    widths: tuple[int, ...] = (16, 32, 64)   # per-view convolutions (3x3, stride 2, ReLU) before global pooling
+    dim: int = 128                           # view token width
+    layers: int = 2                          # transformer encoder layers across the K view tokens (BridgeGap: 2)
+    heads: int = 4
+    ffn_dim: int = 256
+    head_hidden: int = 512                   # MLP from the K flattened tokens to the heatmap
+    iters: int = 2000                        # training iterations
+    batch: int = 8                           # poses per iteration
+    lr: float = 1e-3
+    seconds: float = 0.0                     # wall-time budget of the training (0: none)
+
+
+@dataclass(frozen=True)
 class OptimConfig:
     """AdamW with warm-up + decay and global-norm clipping."""
     lr: float = 1e-4

@@ -171,12 +171,16 @@ for _name, _set, _expected in [
         ("unknown_key", "model.d_modle=3", "unknown config key 'model.d_modle' (did you mean 'model.d_model'?)"),
         ("wrong_type", "optim.lr=fast", "config key 'optim.lr': cannot parse 'fast' as float"),
         ("bad_literal", "optim.schedule=exponential", "must be one of ['cosine', 'linear', 'constant']"),
+        ("predictor_without_external", "train.waypoint_predictor=x", "'train.waypoint_predictor' = 'x' needs "
+                                                                      "model.external_waypoints=true"),
         ("map_target_typo", "data.map_target=semantic", "'data.map_target' must be 'template_text', 'semantic_map' "
                                                          "or a plug-in 'package.module:NAME', got 'semantic'"),
         ("xla_options_garbage", "train.xla_options=garbage", "expected comma-separated KEY=VALUE XLA options"),
         ("unknown_baseline", "eval.train_baselines=nosuch", "eval.train_baselines: ['nosuch'] are not baselines")]:
     case(f"config_{_name}", _expected)(lambda w, tmp, _s=_set: _train(w, tmp, _s))
 
+case("predictor_missing", "train.waypoint_predictor = /nonexistent/wp: no such file or folder")(
+    lambda w, tmp: _train(w, tmp, "model.external_waypoints=true", "train.waypoint_predictor=/nonexistent/wp"))
 case("config_no_task", "expected at least one positive task weight")(
     lambda w, tmp: _train(w, tmp, "train.task_mlm=0", "train.task_sap=0", "train.task_og=0"))
 case("config_unknown_preset", "unknown config 'tinny'")(

@@ -438,9 +438,13 @@ def test_ablation_variants():
     flat = lambda c: {k: v for k, v in _flatten(to_dict(c)).items() if k != "name"}
     expected = {
         "intermediate": [{"model.use_object_decoder", "model.use_map_decoder", "model.use_waypoint_decoder",
-                          "model.use_scene_decoder", "model.external_waypoints"}, {"model.use_object_decoder"},
-                         {"model.use_map_decoder"}, {"model.use_waypoint_decoder", "model.external_waypoints"},
-                         {"model.use_scene_decoder"}, set()],
+                          "model.use_scene_decoder", "model.external_waypoints", "train.waypoint_predictor"},
+                         {"model.use_object_decoder"}, {"model.use_map_decoder"},
+                         {"model.use_waypoint_decoder", "model.external_waypoints", "train.waypoint_predictor"},
+                         {"model.use_scene_decoder"}, set(),
+                         {"model.use_object_decoder", "model.use_map_decoder", "model.use_waypoint_decoder",
+                          "model.use_scene_decoder", "model.external_waypoints"},
+                         {"model.use_waypoint_decoder", "model.external_waypoints"}],
         "bev_scale": [{"model.bev_size"}, set(), {"model.bev_size"}],
         "design": [{"model.modular"}, set()],
         "map_target": [{"data.map_target"}, set()],
@@ -452,6 +456,11 @@ def test_ablation_variants():
             got = {k for k, v in flat(cfg).items() if flat(base)[k] != v}
             assert got == want, (table, name, got)
     assert [c.model.bev_size for _, c in AB.variants("bev_scale", base)] == [11, 15, 21]
+    inter = dict(AB.variants("intermediate", base))
+    assert [n for n in inter if "oracle" in n] == ["Base Model (oracle waypoints)",
+                                                   "w/o Waypoint Decoder (oracle waypoints)"]
+    assert all((c.train.waypoint_predictor == AB.PREDICTOR) == (c.model.external_waypoints and "oracle" not in n)
+               for n, c in inter.items())          # ground-truth waypoints only in the rows that say so
     rev = AB.family_config(base, "reverie")
     assert rev.env.mode == "discrete" and rev.train.family == "SynREVERIE"
     assert AB.family_config(base, "rxr").env.mode == "continuous"
@@ -511,6 +520,74 @@ def test_ablation_runner_orchestration(tmp_path):
     same = AB.two_level_bootstrap([np.r_[0.0, 1.0] .repeat(10)] * 4, 400, seed=1)
     apart = AB.two_level_bootstrap([np.zeros(20), np.ones(20), np.zeros(20), np.ones(20)], 400, seed=1)
     assert apart[1] - apart[0] > same[1] - same[0]
+
+
+def test_ablation_trains_one_waypoint_predictor_per_family(tmp_path):
+    """Table 4 with stand-ins: the predictor is trained once per family (on the base config) before the rows that
+    use it, those rows train with its path, and only the rows labelled "oracle waypoints" keep the ground truth."""
+    base = get_config("tiny")
+    preds, runs = [], {}
+
+    def predictor_fn(cfg, out_dir):
+        preds.append((cfg.train.family, cfg.model.use_waypoint_decoder, out_dir))
+        return f"{out_dir}/ckpt_1.safetensors"
+
+    def train_fn(cfg, out_dir):
+        runs[out_dir] = cfg
+        return f"{out_dir}/ckpt"
+
+    def eval_fn(cfg, ckpt, split, family):
+        return {k: np.ones(3) for k in D.TABLE_METRICS[family]}
+
+    rows, md = AB.run_ablation("intermediate", base, families=("r2r", "reverie"), out_dir=tmp_path, train_fn=train_fn,
+                               eval_fn=eval_fn, n_boot=20, log=lambda s: None, predictor_fn=predictor_fn)
+    assert [p[:2] for p in preds] == [("SynR2R-CE", True), ("SynREVERIE", True)]       # the base's config
+    for out_dir, cfg in runs.items():
+        fam = cfg.train.family
+        want = next(p[2] for p in preds if p[0] == fam) + "/ckpt_1.safetensors"
+        oracle = "oracle" in out_dir
+        assert cfg.train.waypoint_predictor == (want if cfg.model.external_waypoints and not oracle else "")
+    assert "Base Model (oracle waypoints)" in md and len(runs) == 8 * 2
+
+
+def test_waypoint_predictor_trains_and_is_frozen_in_the_base_rows(root, tmp_path):
+    """train_waypoints on the tiny train split writes a checkpoint that load_predictor reads back (and refuses for
+    another predictor config); a Base-row config built on it carries it in its parameters, never trainable, and
+    observations take their external candidates from it."""
+    from envs_mjx import agent_env
+    from experiments import make_train as MK
+    from experiments import train_waypoints as TW
+    from p3nav_jax.checkpoint import load_checkpoint
+    from p3nav_jax.observation import Observation
+    cfg = apply_overrides(CFG, [f"train.data_root={root.parent}", "predictor.iters=4"])
+    path = TW.train_predictor(cfg, tmp_path / "wp", progress=False, log=lambda s: None)
+    ck = load_checkpoint(path)
+    assert ck["step"] == 4 and ck["extra"]["kind"] == TW.KIND and math.isfinite(ck["extra"]["last_loss"])
+    pp = TW.load_predictor(cfg, tmp_path / "wp")
+    with pytest.raises(ValueError, match="predictor.dim"):
+        TW.load_predictor(apply_overrides(cfg, ["predictor.dim=48"]), path)
+    base = apply_overrides(cfg, ["model.use_waypoint_decoder=false", "model.external_waypoints=true",
+                                 f"train.waypoint_predictor={path}"])
+    fns = MK.make_train(base)
+    shapes = jax.eval_shape(fns.init, jax.random.key(0))["params"]
+    assert "waypoint_predictor" in shapes
+    for mask in fns.masks(shapes):
+        flat = jax.tree_util.tree_flatten_with_path(mask)[0]
+        assert not any(v for p, v in flat if p[0].key == "waypoint_predictor")
+        assert any(v for p, v in flat if p[0].key != "waypoint_predictor")
+    src = TW.external_source({"waypoint_predictor": pp}, base)
+    r = base.env.render
+    rng = np.random.default_rng(1)
+    obs = Observation(rgb=rng.random((2, r.num_views, r.height, r.width, 3)).astype(np.float32),
+                      depth=rng.uniform(1, 5, (2, r.num_views, r.height, r.width)).astype(np.float32),
+                      pose=np.zeros((2, 3), np.float32))
+    env = type("Env", (), {"cfg": base.env, "observe": staticmethod(lambda s: Observation(*s))})   # no renderer
+    got = agent_env.observation(env, (obs.rgb, obs.depth, obs.pose), base, external=src)
+    from p3nav_jax import waypoint_predictor as WP
+    want = WP.candidates(pp, obs.rgb, obs.depth, base.predictor, base.model)
+    np.testing.assert_array_equal(np.asarray(got.ext_waypoints), np.asarray(want[0]))
+    np.testing.assert_array_equal(np.asarray(got.ext_waypoint_mask), np.asarray(want[2]))
+    assert TW.external_source({"waypoint_predictor": pp}, cfg) is None       # the decoder's own candidates
 
 
 def test_visualize_writes_png_and_mp4(root, prep, params, tmp_path):

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from envs_mjx.config import AgentConfig, DataConfig, EnvConfig, RenderConfig, SceneConfig
-from p3nav_jax.config import ModelConfig, OptimConfig
+from p3nav_jax.config import ModelConfig, OptimConfig, PredictorConfig
 
 from .checks import check_config
 from .overrides import ConfigError, apply_overrides, from_dict, to_dict, valid_keys
@@ -27,6 +27,7 @@ class Config:
     seed: int = 0       # parameter initialisation and training randomness; the data's is data.episode_seed
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)   # train.waypoint_predictor's network
     optim: OptimConfig = field(default_factory=OptimConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -104,6 +105,8 @@ def tiny() -> Config:
                           isg_layers=1, pfe_layers=1, gmc_layers=1, planner_max_steps=16,
                           graph_max_nodes=16),
         optim=OptimConfig(warmup_steps=5, total_steps=200),
+        predictor=PredictorConfig(widths=(8, 16), dim=32, layers=1, heads=4, ffn_dim=64, head_hidden=64, iters=30,
+                                  batch=2),
         data=DataConfig(train_houses=3, val_unseen_houses=1, test_unseen_houses=1,
                         r2r_paths_train=6, r2r_paths_val_seen=2, r2r_paths_unseen=4, r2r_instructions_per_path=2,
                         rxr_paths_train=4, rxr_paths_val_seen=1, rxr_paths_unseen=3, rxr_instructions_per_path=1,

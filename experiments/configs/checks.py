@@ -176,6 +176,9 @@ def check_config(cfg) -> None:
     # a built-in map-semantics target or a plug-in encoder (experiments.map_semantics; imported by the build)
     if target is not None and target not in ("template_text", "semantic_map") and not _PLUGIN.match(str(target)):
         raise _fail("data.map_target", "'template_text', 'semantic_map' or a plug-in 'package.module:NAME'", target)
+    if values.get("train.waypoint_predictor") and not values.get("model.external_waypoints"):
+        raise ConfigError(f"config key 'train.waypoint_predictor' = {values['train.waypoint_predictor']!r} needs "
+                          f"model.external_waypoints=true (the predictor replaces the external ground truth)")
     split = values.get("eval.split")
     if split is not None:
         from envs_mjx.episodes import SPLITS

@@ -19,6 +19,11 @@ from typing import Literal
 class TrainConfig:
     family: Literal["SynR2R-CE", "SynRxR-CE", "SynREVERIE"] = "SynR2R-CE"
     data_root: str = "data"              # the dataset lives in {data_root}/{config name}
+    # a trained waypoint predictor (experiments.train_waypoints: its checkpoint file or folder), the frozen candidate
+    # source of model.external_waypoints configs (the Base / w/o Waypoint Decoder rows) in place of the dataset's
+    # ground-truth waypoints; "" keeps those ("oracle waypoints"). Its parameters join the model's as
+    # params['waypoint_predictor'], never trained, so the run's checkpoints carry the predictor they were trained with
+    waypoint_predictor: str = ""
     # ------------------------------------------------------------------ pretraining
     pretrain_iters: int = 200_000
     pretrain_batch: int = 12
