@@ -307,10 +307,12 @@ def _build(cfg, spec: RolloutSpec, log: StepLog):
 
 
 class _ProgramConfig(NamedTuple):
-    """The parts of a Config the rollout program reads (hashable: the program cache's key)."""
+    """The parts of a Config the rollout program reads (hashable: the program cache's key); predictor: the frozen
+    waypoint predictor's architecture (model.external_waypoints runs with a trained one in params)."""
     env: Any
     model: Any
     data: Any
+    predictor: Any = None
 
 
 @functools.lru_cache(maxsize=16)
@@ -321,7 +323,8 @@ def _program(pcfg: _ProgramConfig, spec: RolloutSpec) -> tuple[Any, StepLog]:
 
 
 def _program_for(cfg, spec: RolloutSpec) -> tuple[Any, StepLog]:
-    return _program(_ProgramConfig(env=cfg.env, model=cfg.model, data=cfg.data), spec._replace(log_steps=False))
+    return _program(_ProgramConfig(env=cfg.env, model=cfg.model, data=cfg.data,
+                                   predictor=getattr(cfg, "predictor", None)), spec._replace(log_steps=False))
 
 
 def rollout_fn(cfg, spec: RolloutSpec):
