@@ -91,6 +91,11 @@ class EnvConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     mode: Literal["continuous", "discrete"] = "continuous"
+    # candidates offered to the planner in discrete mode: the model's predicted waypoints (snapped to graph
+    # neighbours when executed), or the navigation graph's neighbours of the current viewpoint, as the discrete
+    # benchmarks' simulator provides them (R2R, RxR, REVERIE; envs_mjx.agent_env.graph_candidates). Continuous
+    # mode always uses the predicted ones; pretraining (replayed reference paths) keeps the predicted ones too
+    candidates: Literal["predicted", "graph"] = "predicted"
     # mjx: the capsule is a MuJoCo body stepped by mjx.step; kinematic: it slides along obstacles by geometric
     # push-out (envs_mjx.kinematic), as VLN-CE's navmesh agent does
     physics: Literal["mjx", "kinematic"] = "mjx"
@@ -147,7 +152,9 @@ class DataConfig:
     # targets: pose grid of map-semantics latents, objects, waypoints
     pose_spacing: float = 0.5           # metres between grid poses
     pose_headings: int = 4
-    map_target: Literal["template_text", "semantic_map"] = "template_text"
+    # map-semantics targets (experiments.map_semantics): template_text (T), semantic_map (V_m) or a plug-in
+    # encoder "package.module:NAME" (e.g. a vision-language model, the paper's V_e / V_i)
+    map_target: str = "template_text"
     map_text_encoder: Literal["minilm", "random"] = "minilm"
     map_raster_resolution: float = 0.1  # top-down semantic map cell (metres)
     semantic_pool: int = 5              # semantic_map latent: per-class fractions on a pool x pool grid

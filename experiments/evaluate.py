@@ -42,6 +42,7 @@ from p3nav_jax import model as M
 from . import eval_data as D
 from . import eval_policies as EP
 from . import instruction_shuffle as IS
+from . import module_metrics as MM
 from . import rollout as R
 from .configs import add_config_arguments
 from .tables import format_tables, results_to_json
@@ -204,7 +205,7 @@ def make_tokenizer(cfg) -> Callable:
 
 
 def _load_tables(cfg, root: Path, scene_ids: Iterable[str]):
-    """Stacked target tables of the houses (external waypoints only) and scene_id -> row."""
+    """Stacked target tables of the houses (external waypoints, module metrics) and scene_id -> row."""
     ids = sorted(set(scene_ids))
     tables = ds.load_tables(root, [ds.seed_of(s) for s in ids], cfg.data.map_target)
     return tables, {s: i for i, s in enumerate(ids)}
@@ -215,6 +216,9 @@ def baseline_params(cfg):
     """Parameters of the model branch for baseline runs (never executed by them): zeros of the right shapes,
     no text-encoder weights read."""
     shapes = M.param_shapes(cfg.model)
+    if cfg.model.external_waypoints and cfg.train.waypoint_predictor:      # the model's tree, predictor included
+        from .train_waypoints import predictor_shapes
+        shapes = {**shapes, "waypoint_predictor": predictor_shapes(cfg)}
     return jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
 
 
@@ -231,6 +235,13 @@ def load_params(cfg, checkpoint) -> tuple[Any, dict]:
                                     f"this folder")
         checkpoint = found
     ck = load_checkpoint(checkpoint, expected_config=to_dict(cfg), compare=("model",))
+    if "waypoint_predictor" in ck["params"]:        # a Base-row model: its frozen predictor's architecture too
+        from p3nav_jax.checkpoint import CheckpointError, config_differences
+        from .train_waypoints import ARCHITECTURE
+        diffs = config_differences(ck["config"], to_dict(cfg), compare=ARCHITECTURE)
+        if diffs:
+            raise CheckpointError(f"{ck['path']}: its waypoint predictor was built with other settings: "
+                                  + "; ".join(diffs))
     return ck["params"], {"path": ck["path"], "step": ck["step"], "config": ck["config"]}
 
 
@@ -265,6 +276,7 @@ def _episode_records(fam: str, batches, record: bool) -> list[dict]:
                 t = int(out.planning_steps[i])
                 rec["trace"] = {k: v[:t, i] for k, v in out.trace.items()}
                 rec["records"] = {k: v[:t, i] for k, v in out.records.items()}
+                rec["modules"] = {k: v[:t, i] for k, v in out.modules.items()}
             recs.append(rec)
     return recs
 
@@ -326,11 +338,17 @@ def prepare(cfg, split: str, root=None, max_episodes: int | None = None, record:
     tokenize = tokenize or make_tokenizer(cfg)
     own = split_sizes(cfg, root, split, tokenize, max_episodes)
     sizes = own if sizes is None else merge_sizes(own, sizes)
+    spec = R.rollout_spec(cfg, D.FAMILIES, record)
     tables, rows = None, None
-    if cfg.model.external_waypoints:
-        sids = [e.scene_id for fam in D.FAMILIES for e in ds.load_split(root, fam, split)[0]]
+    if cfg.model.external_waypoints or spec.modules:
+        sids = []
+        for fam in D.FAMILIES:
+            try:
+                sids += [e.scene_id for e in ds.load_split(root, fam, split, check=False)[0]]
+            except FileNotFoundError:
+                continue
         tables, rows = _load_tables(cfg, root, sids)
-    return Prepared(root, split, max_episodes, {}, sizes, R.rollout_spec(cfg, D.FAMILIES, record), tables, rows)
+    return Prepared(root, split, max_episodes, {}, sizes, spec, tables, rows)
 
 
 def _family_episodes(cfg, prep: Prepared, fam: str) -> list[D.HostEpisode]:
@@ -362,7 +380,9 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     -> (metrics: {metric: mean, 'sr_ci', 'spl_ci': [lo, hi], 'n', 'family', 'split', 'policy', 'instructions',
         'dropped', 'seconds'},
         records: one dict per episode: episode_id, metrics, path (T, 3) world poses, stopped, planning_steps,
-        actions, pred_object, target_object, final_vp, instruction [, trace, records]).
+        actions, pred_object, target_object, final_vp, instruction [, trace, records, modules]).
+    With eval.module_metrics the model's metrics also hold Figure 3's (`module_metrics.summarise`: det_map,
+    det_mar, wp_open, wp_chamfer, wp_hausdorff, map_cos, module_steps).
     """
     fam = D.canonical_family(family)
     tokenize = make_tokenizer(cfg)
@@ -397,6 +417,8 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     records = _episode_records(fam, batches, record)
     per_ep = {k: np.array([r["metrics"][k] for r in records]) for k in records[0]["metrics"]}
     metrics = aggregate_family(fam, per_ep, cfg.eval.bootstrap_samples, cfg.eval.bootstrap_seed)
+    if prep.spec.modules and policy == "model":       # Figure 3 (the baselines have no modules)
+        metrics.update(MM.summarise(MM.gather(batches), cfg.model))
     metrics.update(family=fam, split=split, policy=policy, instructions=instructions, dropped=len(dropped),
                    seconds=time.time() - t0)
     for r in records:
@@ -432,6 +454,7 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
     instructions: the model's rows, 'true' and / or 'shuffled' (`evaluate_split`); the baselines do not read the
     instruction and get one row each.
     -> (results {row name: {family: {split: metrics}}} for `format_tables`, records {(row, family): records});
+    family: `eval_data.result_family` (SynR2R / SynRxR for the CE families with eval.discrete = 'all');
     row name = name_of(policy) (default: 'P3Nav' for the model, the policy name otherwise), with ', shuffled
     instructions' appended for the model's shuffled row (`instruction_shuffle.row_name`)."""
     prep = prepared or prepare(cfg, split, root, max_episodes, record, sizes=sizes)
@@ -450,8 +473,9 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
                     continue
                 m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
                                          progress=progress, prepared=prep, instructions=mode)
-                results.setdefault(row, {}).setdefault(fam, {})[split] = m
-                records[(row, fam)] = recs
+                label = D.result_family(cfg, fam)          # discrete R2R / RxR under names of their own
+                results.setdefault(row, {}).setdefault(label, {})[split] = m
+                records[(row, label)] = recs
     return results, records
 
 

@@ -213,6 +213,86 @@ def test_model_grounding_and_records(runs):
         assert all(allowed[i, n] for i, n in enumerate(nodes))        # the argmax is always a choosable node
 
 
+def test_figure3_matches_numpy_over_the_recorded_steps(runs, prep):
+    """Figure 3 (module metrics computed in the rollout, pooled on the host) against a float64 NumPy computation
+    over the recorded per-step arrays; the ground truth is the targets at the recorded decision poses."""
+    from envs_mjx import targets as T
+    from experiments import module_metrics as MM
+    from p3nav_jax.detection_metrics import bev_map_mar
+    spec = T.target_spec(CFG.model, CFG.data, CFG.env.scene)
+    lookup = jax.jit(lambda h, p: T.batch_targets(prep.tables, h, p, spec))
+    results = {"P3Nav": {}}
+    for fam in FAMS:
+        m, recs = runs[("model", fam)]
+        results["P3Nav"][fam] = {SPLIT: m}
+        st = {k: np.concatenate([r["modules"][k] for r in recs]) for k in recs[0]["modules"]}
+        poses = np.concatenate([r["trace"]["pose"] for r in recs])
+        rows = np.concatenate([np.full(r["planning_steps"], prep.house_rows[r["scene_id"]]) for r in recs])
+        assert st["valid"].all() and len(poses) == m["module_steps"] == sum(r["planning_steps"] for r in recs) > 0
+        tg = jax.tree_util.tree_map(np.asarray, lookup(rows.astype(np.int32), poses.astype(np.float32)))
+        np.testing.assert_array_equal(st["wp_gt_mask"], tg["wp_mask"])
+        np.testing.assert_allclose(st["wp_gt"], tg["wp_pos"], atol=1e-5)
+        np.testing.assert_array_equal(st["gt_cls"][st["gt_mask"]], tg["obj_cls"][tg["obj_mask"]])
+        np.testing.assert_allclose(st["map_gt"], tg["map_latent"], atol=1e-6)
+        # map semantics: mean cosine similarity
+        a, b = st["map_pred"].astype(np.float64), st["map_gt"].astype(np.float64)
+        cos = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        assert m["map_cos"] == pytest.approx(cos.mean(), abs=1e-5) and -1 <= m["map_cos"] <= 1
+        # waypoints: pooled %Open, Chamfer and Hausdorff over the steps where both sets are non-empty
+        pm, gm = st["wp_pred_mask"], st["wp_gt_mask"]
+        assert m["wp_open"] == pytest.approx((st["wp_open"] & pm).sum() / pm.sum(), abs=1e-9)
+        ch, ha = [], []
+        for k in range(len(pm)):
+            if pm[k].any() and gm[k].any():
+                d = np.linalg.norm(st["wp_pred"][k][pm[k]].astype(np.float64)[:, None]
+                                   - st["wp_gt"][k][gm[k]].astype(np.float64)[None], axis=-1)
+                ch.append(0.5 * (d.min(1).mean() + d.min(0).mean()))
+                ha.append(max(d.min(1).max(), d.min(0).max()))
+        assert ch, fam
+        assert m["wp_chamfer"] == pytest.approx(np.mean(ch), abs=1e-5) and m["wp_chamfer"] >= 0
+        assert m["wp_hausdorff"] == pytest.approx(np.mean(ha), abs=1e-5) and m["wp_hausdorff"] >= m["wp_chamfer"]
+        # detection: each step an image, every query a detection
+        det = bev_map_mar(st["det_box"], st["det_score"], st["det_cls"], np.ones(st["det_score"].shape, bool),
+                          st["gt_box"], st["gt_cls"], st["gt_mask"], CFG.model.num_object_classes)
+        assert (m["det_map"], m["det_mar"]) == (det["map"], det["mar"])
+        assert 0 <= m["det_map"] <= 1 and 0 <= m["det_mar"] <= 1
+        assert all(math.isfinite(m[k]) for k in MM.SUMMARY_KEYS)
+        for pol in ("random", "expert"):                               # no modules: no Figure 3 numbers
+            assert "module_steps" not in runs[(pol, fam)][0]
+    md = TB.format_tables(results)
+    t3 = _md_table(md, "**Figure 3.**")
+    assert t3[0][:3] == ["Methods", "Family", "BEV mAP@0.5↑"] and len(t3) == 1 + len(FAMS)
+    r2r = results["P3Nav"]["SynR2R-CE"][SPLIT]
+    assert t3[1][:3] == ["P3Nav", "R2R-CE", f"{100 * r2r['det_map']:.2f}"]
+    assert t3[1][6:] == [f"{r2r['wp_hausdorff']:.3f}", f"{r2r['map_cos']:.3f}", str(r2r["module_steps"])]
+    js = json.loads(json.dumps(TB.results_to_json(results)))
+    assert [(r["family"], r["det_map"]) for r in js["figure3"]] == [
+        (f, pytest.approx(results["P3Nav"][f][SPLIT]["det_map"])) for f in FAMS]
+
+
+def test_discrete_r2r_rxr_on_the_graph(prep, params):
+    """eval.discrete=all (the appendix's discrete benchmarks) runs SynR2R / SynRxR on the navigation graph through
+    the same compiled program: the expert succeeds on every episode, every pose is a viewpoint and every move an
+    edge of the graph, and the results print as the appendix table."""
+    cfg = apply_overrides(CFG, ["eval.discrete=all"])
+    assert R.rollout_fn(cfg, prep.spec) is R.rollout_fn(CFG, prep.spec)           # no second program
+    results, records = EV.evaluate(cfg, params, SPLIT, ("r2r", "rxr"), ("expert",), record=True, prepared=prep)
+    assert set(results["expert"]) == {"SynR2R", "SynRxR"}
+    for fam, label in (("SynR2R-CE", "SynR2R"), ("SynRxR-CE", "SynRxR")):
+        assert results["expert"][label][SPLIT]["sr"] == 1.0
+        eps = {e.episode_id: e for e in EV._family_episodes(cfg, prep, fam)}
+        for r in records[("expert", label)]:
+            e = eps[r["episode_id"]]
+            d = np.linalg.norm(r["path"][:, None, :2] - e.viewpoints[None], axis=-1)
+            d[:, ~e.vp_mask] = np.inf
+            at = d.argmin(1)
+            assert (d.min(1) < 1e-3).all()                                          # always on a viewpoint
+            moves = [(a, b) for a, b in zip(at[:-1], at[1:]) if a != b]
+            assert moves and all(e.adjacency[a, b] for a, b in moves)               # along graph edges
+    rows = _md_table(TB.format_tables(results), "**Appendix table.**")
+    assert rows[0][1:5] == ["R2R NE↓", "R2R OSR↑", "R2R SR↑", "R2R SPL↑"] and rows[1][3].startswith("100.00")
+
+
 def _md_table(md, title):
     """Rows of the Markdown table after the paragraph starting with `title`: list of cell lists."""
     block = md[md.index(title):].split("\n\n")[1]
@@ -358,9 +438,13 @@ def test_ablation_variants():
     flat = lambda c: {k: v for k, v in _flatten(to_dict(c)).items() if k != "name"}
     expected = {
         "intermediate": [{"model.use_object_decoder", "model.use_map_decoder", "model.use_waypoint_decoder",
-                          "model.use_scene_decoder", "model.external_waypoints"}, {"model.use_object_decoder"},
-                         {"model.use_map_decoder"}, {"model.use_waypoint_decoder", "model.external_waypoints"},
-                         {"model.use_scene_decoder"}, set()],
+                          "model.use_scene_decoder", "model.external_waypoints", "train.waypoint_predictor"},
+                         {"model.use_object_decoder"}, {"model.use_map_decoder"},
+                         {"model.use_waypoint_decoder", "model.external_waypoints", "train.waypoint_predictor"},
+                         {"model.use_scene_decoder"}, set(),
+                         {"model.use_object_decoder", "model.use_map_decoder", "model.use_waypoint_decoder",
+                          "model.use_scene_decoder", "model.external_waypoints"},
+                         {"model.use_waypoint_decoder", "model.external_waypoints"}],
         "bev_scale": [{"model.bev_size"}, set(), {"model.bev_size"}],
         "design": [{"model.modular"}, set()],
         "map_target": [{"data.map_target"}, set()],
@@ -372,6 +456,11 @@ def test_ablation_variants():
             got = {k for k, v in flat(cfg).items() if flat(base)[k] != v}
             assert got == want, (table, name, got)
     assert [c.model.bev_size for _, c in AB.variants("bev_scale", base)] == [11, 15, 21]
+    inter = dict(AB.variants("intermediate", base))
+    assert [n for n in inter if "oracle" in n] == ["Base Model (oracle waypoints)",
+                                                   "w/o Waypoint Decoder (oracle waypoints)"]
+    assert all((c.train.waypoint_predictor == AB.PREDICTOR) == (c.model.external_waypoints and "oracle" not in n)
+               for n, c in inter.items())          # ground-truth waypoints only in the rows that say so
     rev = AB.family_config(base, "reverie")
     assert rev.env.mode == "discrete" and rev.train.family == "SynREVERIE"
     assert AB.family_config(base, "rxr").env.mode == "continuous"
@@ -431,6 +520,74 @@ def test_ablation_runner_orchestration(tmp_path):
     same = AB.two_level_bootstrap([np.r_[0.0, 1.0] .repeat(10)] * 4, 400, seed=1)
     apart = AB.two_level_bootstrap([np.zeros(20), np.ones(20), np.zeros(20), np.ones(20)], 400, seed=1)
     assert apart[1] - apart[0] > same[1] - same[0]
+
+
+def test_ablation_trains_one_waypoint_predictor_per_family(tmp_path):
+    """Table 4 with stand-ins: the predictor is trained once per family (on the base config) before the rows that
+    use it, those rows train with its path, and only the rows labelled "oracle waypoints" keep the ground truth."""
+    base = get_config("tiny")
+    preds, runs = [], {}
+
+    def predictor_fn(cfg, out_dir):
+        preds.append((cfg.train.family, cfg.model.use_waypoint_decoder, out_dir))
+        return f"{out_dir}/ckpt_1.safetensors"
+
+    def train_fn(cfg, out_dir):
+        runs[out_dir] = cfg
+        return f"{out_dir}/ckpt"
+
+    def eval_fn(cfg, ckpt, split, family):
+        return {k: np.ones(3) for k in D.TABLE_METRICS[family]}
+
+    rows, md = AB.run_ablation("intermediate", base, families=("r2r", "reverie"), out_dir=tmp_path, train_fn=train_fn,
+                               eval_fn=eval_fn, n_boot=20, log=lambda s: None, predictor_fn=predictor_fn)
+    assert [p[:2] for p in preds] == [("SynR2R-CE", True), ("SynREVERIE", True)]       # the base's config
+    for out_dir, cfg in runs.items():
+        fam = cfg.train.family
+        want = next(p[2] for p in preds if p[0] == fam) + "/ckpt_1.safetensors"
+        oracle = "oracle" in out_dir
+        assert cfg.train.waypoint_predictor == (want if cfg.model.external_waypoints and not oracle else "")
+    assert "Base Model (oracle waypoints)" in md and len(runs) == 8 * 2
+
+
+def test_waypoint_predictor_trains_and_is_frozen_in_the_base_rows(root, tmp_path):
+    """train_waypoints on the tiny train split writes a checkpoint that load_predictor reads back (and refuses for
+    another predictor config); a Base-row config built on it carries it in its parameters, never trainable, and
+    observations take their external candidates from it."""
+    from envs_mjx import agent_env
+    from experiments import make_train as MK
+    from experiments import train_waypoints as TW
+    from p3nav_jax.checkpoint import load_checkpoint
+    from p3nav_jax.observation import Observation
+    cfg = apply_overrides(CFG, [f"train.data_root={root.parent}", "predictor.iters=4"])
+    path = TW.train_predictor(cfg, tmp_path / "wp", progress=False, log=lambda s: None)
+    ck = load_checkpoint(path)
+    assert ck["step"] == 4 and ck["extra"]["kind"] == TW.KIND and math.isfinite(ck["extra"]["last_loss"])
+    pp = TW.load_predictor(cfg, tmp_path / "wp")
+    with pytest.raises(ValueError, match="predictor.dim"):
+        TW.load_predictor(apply_overrides(cfg, ["predictor.dim=48"]), path)
+    base = apply_overrides(cfg, ["model.use_waypoint_decoder=false", "model.external_waypoints=true",
+                                 f"train.waypoint_predictor={path}"])
+    fns = MK.make_train(base)
+    shapes = jax.eval_shape(fns.init, jax.random.key(0))["params"]
+    assert "waypoint_predictor" in shapes
+    for mask in fns.masks(shapes):
+        flat = jax.tree_util.tree_flatten_with_path(mask)[0]
+        assert not any(v for p, v in flat if p[0].key == "waypoint_predictor")
+        assert any(v for p, v in flat if p[0].key != "waypoint_predictor")
+    src = TW.external_source({"waypoint_predictor": pp}, base)
+    r = base.env.render
+    rng = np.random.default_rng(1)
+    obs = Observation(rgb=rng.random((2, r.num_views, r.height, r.width, 3)).astype(np.float32),
+                      depth=rng.uniform(1, 5, (2, r.num_views, r.height, r.width)).astype(np.float32),
+                      pose=np.zeros((2, 3), np.float32))
+    env = type("Env", (), {"cfg": base.env, "observe": staticmethod(lambda s: Observation(*s))})   # no renderer
+    got = agent_env.observation(env, (obs.rgb, obs.depth, obs.pose), base, external=src)
+    from p3nav_jax import waypoint_predictor as WP
+    want = WP.candidates(pp, obs.rgb, obs.depth, base.predictor, base.model)
+    np.testing.assert_array_equal(np.asarray(got.ext_waypoints), np.asarray(want[0]))
+    np.testing.assert_array_equal(np.asarray(got.ext_waypoint_mask), np.asarray(want[2]))
+    assert TW.external_source({"waypoint_predictor": pp}, cfg) is None       # the decoder's own candidates
 
 
 def test_visualize_writes_png_and_mp4(root, prep, params, tmp_path):

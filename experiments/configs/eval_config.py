@@ -7,6 +7,7 @@ R2R, 25 for RxR; REVERIE as R2R), VLN-CE's 500 low-level actions per episode (`e
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -54,3 +55,11 @@ class EvalConfig:
     # whole batch). Values between can be worse than both (an episode that waited for the quorum may walk on alone
     # after the rest ended). Results per episode are the same for every value (tested).
     plan_quorum: float = 0.0
+    # the paper's Figure 3 (experiments.module_metrics): per planning step of the model, its detections, waypoint
+    # candidates and map latent against the targets at that pose, in the same compiled rollout; printed as a table
+    # beside Tables 1 and 2 and stored in results.json
+    module_metrics: bool = True
+    # which families run on the navigation graph (teleporting between viewpoints): 'reverie' (the paper's main
+    # tables: SynREVERIE discrete, SynR2R-CE / SynRxR-CE continuous) or 'all' (the appendix's discrete R2R / RxR,
+    # reported as SynR2R / SynRxR; with env.candidates=graph the planner gets the graph's neighbours as candidates)
+    discrete: Literal["reverie", "all"] = "reverie"
