@@ -384,8 +384,11 @@ def test_walk_hops_matches_hop_synchronised_move_to(env, houses, episodes, fns):
     """One loop over actions per episode (walk_hops, vmapped) takes exactly the actions of move_to called hop by
     hop across the batch: hops along the navigation graph, a target beyond the outer wall (blocked or out of
     actions), a hop already reached, masked tails, an episode that hits max_episode_steps mid-walk, and a
-    small max_steps. The reference is the schedule walk_hops replaced (`bench walk`'s baseline)."""
+    small max_steps. The reference is the schedule walk_hops replaced (`bench walk`'s baseline). Both run the
+    kinematic agent (`env.physics = kinematic`): the schedules are the same code for either physics, and its step
+    compiles in a fraction of MJX's (the MJX step is covered by the random walk, move_to and the kinematic match)."""
     from experiments.bench import hop_synchronised_walk
+    env = NavEnv(dataclasses.replace(CFG, physics="kinematic"))
     scenes, graphs = houses
     s0 = fns["reset_b"](jax.random.split(jax.random.PRNGKey(1), B), episodes)
     hops, mask = np.zeros((B, 5, 2), np.float32), np.zeros((B, 5), bool)

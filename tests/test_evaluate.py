@@ -26,8 +26,13 @@ from experiments import visualize as VZ
 from experiments.configs import apply_overrides, get_config, to_dict
 from p3nav_jax.checkpoint import save_checkpoint
 
-# tiny with one train house: the evaluation splits (one val_unseen house) are those of tiny, the build is faster
-CFG = apply_overrides(get_config("tiny"), ["data.train_houses=1"])
+# tiny with one train house: the evaluation splits (one val_unseen house) are those of tiny, the build is faster.
+# The kinematic agent (env.physics = kinematic): evaluation runs the same schedule and metrics for either physics,
+# and the rollout program compiles in far less time without MJX's solver (MJX walking in a compiled program is
+# covered by the fine-tuning step in test_train and by test_env).
+OVERRIDES = ["data.train_houses=1", "env.physics=kinematic"]
+CFG = apply_overrides(get_config("tiny"), OVERRIDES)
+SETS = [a for o in OVERRIDES for a in ("--set", o)]
 SPLIT = "val_unseen"
 FAMS = D.FAMILIES
 
@@ -413,7 +418,7 @@ def test_evaluate_cli_writes_outputs(monkeypatch, tmp_path, runs, root):
 
     monkeypatch.setattr(EV, "evaluate", fake_evaluate)
     out = tmp_path / "ev"
-    EV.main(["--config", "tiny", "--set", "data.train_houses=1", "--data", str(root), "--policy", "baselines",
+    EV.main(["--config", "tiny", *SETS, "--data", str(root), "--policy", "baselines",
              "--family", "r2r,reverie", "--out", str(out)])
     assert seen["policies"] == ["random", "forward", "expert"] and seen["families"] == ["SynR2R-CE", "SynREVERIE"]
     assert "**Table 1.**" in (out / "tables.md").read_text() and "**Table 2.**" in (out / "tables.md").read_text()
@@ -595,7 +600,7 @@ def test_visualize_writes_png_and_mp4(root, prep, params, tmp_path):
     out = tmp_path / "pictures"
     ep = EV._family_episodes(CFG, prep, "SynR2R-CE")[0]
     png, mp4 = VZ.main(["--checkpoint", str(tmp_path / "ckpt"), "--episode", ep.episode_id, "--config", "tiny",
-                        "--set", "data.train_houses=1", "--data", str(root), "--out", str(out)])
+                        *SETS, "--data", str(root), "--out", str(out)])
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 600
     cap = cv2.VideoCapture(str(mp4))
