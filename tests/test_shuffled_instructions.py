@@ -139,7 +139,7 @@ def test_evaluate_gives_both_rows_and_the_note(monkeypatch):
            for e in _episodes()[:8]]
     truth = {e.episode_id: e.instruction for e in eps}
     monkeypatch.setattr(EV.R, "run_batches", _fake_rollout(truth))
-    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False), None, None)
+    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False, modules=False), None, None)
     res, recs = EV.evaluate(CFG, None, "val_unseen", ("r2r",), ("model", "random"), prepared=prep,
                             instructions=("true", "shuffled"))
     assert list(res) == ["P3Nav", "P3Nav, shuffled instructions", "random"]
@@ -177,7 +177,7 @@ def test_trainer_table_has_the_shuffled_row_and_says_what_the_rows_are(monkeypat
                          e.ref_viewpoints, e.ref_viewpoints, 1.0, None, None, None, None, -1, None, None)
            for e in _episodes()[:8]]
     monkeypatch.setattr(EV.R, "run_batches", _fake_rollout({e.episode_id: e.instruction for e in eps}))
-    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False), None, None)
+    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False, modules=False), None, None)
     assert CFG.eval.train_instructions == ("true", "shuffled") and CFG.eval.pictures == 0
     md = T._evaluate(CFG, None, tmp_path, log=lambda s: None, prepared=prep,
                      iterations={"pretrain": 24, "finetune": 12})
