@@ -225,15 +225,10 @@ def baseline_params(cfg):
 def load_params(cfg, checkpoint) -> tuple[Any, dict]:
     """(params, checkpoint info) from a checkpoint file or directory (its latest); the model section of its
     config must equal cfg.model (p3nav_jax.checkpoint raises naming every differing field)."""
-    from p3nav_jax.checkpoint import load_checkpoint
+    from p3nav_jax.checkpoint import intact_checkpoint_path, load_checkpoint
     from .configs import to_dict
-    from p3nav_jax.checkpoint import latest_intact_checkpoint
-    if Path(checkpoint).is_dir():
-        found = latest_intact_checkpoint(checkpoint, warn=lambda m: print(m, file=sys.stderr))
-        if found is None:
-            raise FileNotFoundError(f"--checkpoint {checkpoint}: no intact checkpoint (ckpt_<step>.safetensors) in "
-                                    f"this folder")
-        checkpoint = found
+    checkpoint = intact_checkpoint_path(checkpoint, f"--checkpoint {checkpoint}",
+                                        warn=lambda m: print(m, file=sys.stderr))
     ck = load_checkpoint(checkpoint, expected_config=to_dict(cfg), compare=("model",))
     if "waypoint_predictor" in ck["params"]:        # a Base-row model: its frozen predictor's architecture too
         from p3nav_jax.checkpoint import CheckpointError, config_differences

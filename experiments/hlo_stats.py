@@ -186,7 +186,7 @@ def hlo_stats(text: str, unknown_trips: int = 1) -> HloStats:
     loops without a known trip count (0 gives the part of the program whose launches the text fixes)."""
     comps, entry = _parse(text)
     shapes = {c: {i.name: _dims(i.shape) for i in ins} for c, ins in comps.items()}
-    loops = {"n": 0, "unknown": 0, "instructions": 0, "per_iteration": []}
+    tally = {"loops": 0, "unknown": 0, "instructions": 0, "per_iteration": []}
     memo: dict = {}
 
     def fused_flops(comp: str) -> float:
@@ -205,14 +205,14 @@ def hlo_stats(text: str, unknown_trips: int = 1) -> HloStats:
         flops = kernels = 0.0
         for ins in comps.get(comp, []):
             if ins.op == "while":
-                loops["n"] += 1
+                tally["loops"] += 1
                 trip = _backend(ins.attrs).get("known_trip_count", {}).get("n")
                 n = int(trip) if trip is not None else unknown_trips
                 bf, bk = run(_called(ins.attrs, "body")[0])
                 cf, ck = run(_called(ins.attrs, "condition")[0])
                 if trip is None:
-                    loops["unknown"] += 1
-                    loops["per_iteration"].append(bk + ck)
+                    tally["unknown"] += 1
+                    tally["per_iteration"].append(bk + ck)
                 flops += n * bf + (n + 1) * cf
                 kernels += n * bk + (n + 1) * ck
             elif ins.op == "conditional":
@@ -230,13 +230,13 @@ def hlo_stats(text: str, unknown_trips: int = 1) -> HloStats:
                 for c in _called(ins.attrs, "calls"):
                     flops += fused_flops(c)
                 kernels += ins.op not in _NO_KERNEL
-                loops["instructions"] += ins.op not in _NO_KERNEL
+                tally["instructions"] += ins.op not in _NO_KERNEL
         memo[comp] = (flops, kernels)
         return memo[comp]
 
     flops, kernels = run(entry)
-    return HloStats(flops=flops, kernels=kernels, while_loops=loops["n"], unknown_trip_counts=loops["unknown"],
-                    instructions=loops["instructions"], loop_iteration_kernels=tuple(loops["per_iteration"]))
+    return HloStats(flops=flops, kernels=kernels, while_loops=tally["loops"], unknown_trip_counts=tally["unknown"],
+                    instructions=tally["instructions"], loop_iteration_kernels=tuple(tally["per_iteration"]))
 
 
 def compiled_stats(compiled) -> dict:

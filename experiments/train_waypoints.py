@@ -25,7 +25,7 @@ import numpy as np
 from envs_mjx.env import make_env
 from envs_mjx.targets import batch_targets, target_spec
 from p3nav_jax import waypoint_predictor as WP
-from p3nav_jax.checkpoint import latest_intact_checkpoint, load_checkpoint, save_checkpoint
+from p3nav_jax.checkpoint import intact_checkpoint_path, load_checkpoint, save_checkpoint
 from p3nav_jax.config import OptimConfig
 from p3nav_jax.optim import adamw_init, adamw_update
 
@@ -129,14 +129,9 @@ def train_predictor(cfg, out_dir, *, progress: bool = True, log=print) -> str:
 def load_predictor(cfg, path):
     """The predictor's parameters from a checkpoint file or folder (its newest intact one), checked against
     cfg.predictor, the model's heatmap grid and the panorama's view count (one line naming the field otherwise)."""
-    p = Path(path)
-    if p.is_dir():
-        found = latest_intact_checkpoint(p)
-        if found is None:
-            raise FileNotFoundError(f"train.waypoint_predictor = {path}: no intact checkpoint in this folder")
-        p = Path(found)
-    elif not p.is_file():
+    if not Path(path).exists():
         raise FileNotFoundError(f"train.waypoint_predictor = {path}: no such file or folder")
+    p = Path(intact_checkpoint_path(path, f"train.waypoint_predictor = {path}"))
     ck = load_checkpoint(p, expected_config=to_dict(cfg), compare=ARCHITECTURE)
     if ck["extra"].get("kind") != KIND:
         raise ValueError(f"train.waypoint_predictor = {path}: {p} is not a waypoint predictor checkpoint")

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["CheckpointError", "save_checkpoint", "latest_checkpoint", "list_checkpoints", "load_checkpoint",
-           "config_differences", "latest_intact_checkpoint", "read_config"]
+           "config_differences", "latest_intact_checkpoint", "intact_checkpoint_path", "read_config"]
 
 FORMAT = "p3nav-jax-checkpoint"
 VERSION = 2                     # safetensors; version 1 is the .npz format (read only)
@@ -363,6 +363,18 @@ def read_config(path) -> tuple[int, dict]:
     except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError, TypeError, UnicodeDecodeError,
             struct.error) as e:
         raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt ({type(e).__name__}: {e})") from e
+
+
+def intact_checkpoint_path(path, field: str, warn=None) -> str:
+    """A checkpoint argument resolved to a file: `path` itself unless it is a folder, then the folder's newest
+    intact checkpoint (`latest_intact_checkpoint`, warn as there); FileNotFoundError naming `field` (e.g.
+    '--checkpoint DIR') when the folder holds none."""
+    if not Path(path).is_dir():
+        return str(path)
+    found = latest_intact_checkpoint(path, warn=warn)
+    if found is None:
+        raise FileNotFoundError(f"{field}: no intact checkpoint (ckpt_<step>.safetensors) in this folder")
+    return found
 
 
 def latest_intact_checkpoint(directory, warn=None) -> str | None:
