@@ -24,6 +24,8 @@
 #          its initialisation).
 #   BASELINES (default expert): comma-separated baselines evaluated beside the model (empty: the model only; each
 #          one is another batch of continuous MJX rollouts, latency bound on a GPU).
+#   SETS: extra --set overrides for the data build and the trainer, after the script's own (a later --set of the
+#          same key wins), e.g. a learning recipe for another preset.
 #
 # Why these overrides (docs/design.md "GPU: compile flags and physics" has the measurements behind them):
 # - 16 training houses (1,024 episodes) build in a fraction of the time of 72 and are more than a few minutes of
@@ -47,7 +49,7 @@ mkdir -p "$OUT"
 . "$(dirname "$0")/gpu_common.sh"
 gpu_install || exit 1
 D="--set data.train_houses=${TRAIN_HOUSES:-16} --set data.val_unseen_houses=${VAL_HOUSES:-2} --set data.test_unseen_houses=1"
-gpu_build_data "$OUT/build.log" $D || exit 1
+gpu_build_data "$OUT/build.log" $D ${SETS:-} || exit 1
 gpu_xla_env
 RUN=$PWD/runs/gpu_$CONFIG
 RESUME=
@@ -61,7 +63,7 @@ timeout "$REM" python3 -m experiments.train --config "$CONFIG" $D --out "$RUN" -
   --set train.ckpt_every=100000 \
   --set train.log_every=10 --set eval.max_episodes=32 --set eval.batch_size=32 \
   --set eval.train_baselines="(${BASELINES-expert})" --set eval.pictures=1 --set eval.log_steps=true --set eval.plan_quorum=0 \
-  2>&1 | drop_warp_noise | tee "$OUT/train.log"
+  ${SETS:-} 2>&1 | drop_warp_noise | tee "$OUT/train.log"
 # Everything but the checkpoints (a paper checkpoint is 650 MB): the tables, summary, loss curves and picture strip
 # as files, the rest of the run directory as one tar.
 mkdir -p "$OUT/run"
