@@ -83,6 +83,13 @@ class RenderConfig:
     tile_size: int = 8                  # tiles of tile_size x tile_size pixels (a divisor of height/width if not)
     tile_candidates: tuple[int, int, int, int] = (32, 4, 4, 4)   # per tile: boxes, spheres, capsules, ellipsoids
     fallback_tiles: int = 8             # undecided tiles re-cast against every geom per loop iteration
+    # Geom slots the casters test, per type (boxes, spheres, capsules, ellipsoids): the first n of each type's block;
+    # () = all. Unused slots are parked and invisible, so limits that cover every house's used slots give the same
+    # images for less work (paper-size houses use about half their slots; a house that needs more is refused where
+    # its arrays are made, NavEnv.episode_arrays). experiments.train_data.fit_slot_limits sets them from a dataset
+    # (`render.slots = "dataset"`, the manifest's `slot_usage`)
+    slot_limits: tuple[int, ...] = ()
+    slots: Literal["all", "dataset"] = "all"
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from p3nav_jax.observation import Observation
 from . import kinematic, mjcf
 from .config import EnvConfig
 from .render import render_panorama
-from .scene_types import Scene, slot_types
+from .scene_types import Scene, slot_limit_mask, slot_types, slot_usage
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 _FAR = 1.0e6
@@ -134,6 +134,8 @@ class NavEnv:
         self.agent_body, self.agent_geom = ids["body"], ids["geom"]
         self.slot_types = slot_types(cfg.scene)
         self.num_slots = len(self.slot_types)
+        # the slots the renderer tests (render.slot_limits); every house given to episode_arrays must fit them
+        self.render_slots = slot_limit_mask(cfg.scene, cfg.render.slot_limits)
         self.agent_rbound = float(self.mj_model.geom_rbound[self.agent_geom])
         self.agent_z = (a.clearance_height, a.height)
 
@@ -147,6 +149,11 @@ class NavEnv:
             # the slot layout must be the template's
             if not np.array_equal(slot_types(scene.cfg), slot_types(self.cfg.scene)):
                 raise ValueError("scene.cfg: its slot counts (max_boxes, ...) differ from the env's SceneConfig")
+        limits = self.cfg.render.slot_limits
+        if limits and any(u > n for u, n in zip(slot_usage(scene.geom_type, scene.geom_mask), limits)):
+            raise ValueError(f"render.slot_limits = {tuple(limits)}: house {scene.seed} uses slots up to "
+                             f"{slot_usage(scene.geom_type, scene.geom_mask)} (boxes, spheres, capsules, ellipsoids); "
+                             f"raise the limits or leave them () for all slots")
         arrays = mjcf.scene_model_arrays(scene, self.mj_model)
         g = self.mj_model.ngeom
         cls = np.full(g, -1, np.int32)
@@ -267,7 +274,7 @@ class NavEnv:
         episode = state.episode if episode is None else episode
         return render_panorama(self.model(episode), state.data, state.pose, self.cfg.render,
                                self.cfg.agent.camera_height, episode.geom_class, episode.geom_object,
-                               bodyexclude=self.agent_body)
+                               bodyexclude=self.agent_body, slots=self.render_slots)
 
     def observe(self, state: State, episode: EpisodeArrays | None = None) -> Observation:
         """What the agent sees: the panorama's rgb and depth and its pose (`p3nav_jax.observation.Observation`,

@@ -117,19 +117,21 @@ def _nearest(lb: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 
 def cast_tiles(m: mjx.Model, d: mjx.Data, origin: jax.Array, dirs: jax.Array, candidates: tuple[int, ...],
-               fallback_tiles: int = 8, bodyexclude: int = -1) -> tuple[jax.Array, jax.Array, jax.Array]:
+               fallback_tiles: int = 8, bodyexclude: int = -1,
+               slots: np.ndarray | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """**contract** (dist (T, n), geom_id (T, n) int32, fallback () int32 tiles re-cast in full) of rays from
     one origin (3,) along dirs (T, n, 3) grouped in tiles, equal to `render.cast_rays` (= mjx.ray) ray by ray.
 
     candidates: per type of CANDIDATE_TYPES the candidates each tile tests (static ints >= 1). Same filters as
-    cast_rays with flg_static True and no geomgroup; planes are always tested (no bounding sphere)."""
+    cast_rays with flg_static True and no geomgroup (slots as there); planes are always tested (no bounding
+    sphere)."""
     if dirs.ndim != 3 or dirs.shape[-1] != 3 or origin.shape != (3,):
         raise ValueError(f"origin, dirs: expected (3,) and (T, n, 3), got {origin.shape} and {dirs.shape}")
     if len(candidates) != len(CANDIDATE_TYPES) or min(candidates) < 1:
         raise ValueError(f"RenderConfig.tile_candidates: expected {len(CANDIDATE_TYPES)} ints >= 1 (boxes, "
                          f"spheres, capsules, ellipsoids), got {candidates}")
     gtype = np.asarray(m.geom_type)
-    keep = render.geom_filter(m, (), True, bodyexclude)
+    keep = render.candidate_geoms(m, slots, render.geom_filter(m, (), True, bodyexclude))
     if np.any(keep & (gtype == render._MESH)):
         raise ValueError("m.geom_type: cast_tiles handles plane, sphere, capsule, ellipsoid and box geoms")
     visible = render.visible_geoms(m)
@@ -165,12 +167,12 @@ def cast_tiles(m: mjx.Model, d: mjx.Data, origin: jax.Array, dirs: jax.Array, ca
         best_d, best_id = render.merge_type(best_d, best_id, dmin, g)
     # decided: every ray's hit is nearer than anything left out of the candidate lists
     decided = jnp.isinf(next_lb) | (jnp.max(best_d, 1) < next_lb)
-    best_d, best_id = _fallback(m, d, origin, dirs, best_d, best_id, decided, fallback_tiles, bodyexclude)
+    best_d, best_id = _fallback(m, d, origin, dirs, best_d, best_id, decided, fallback_tiles, bodyexclude, slots)
     dist, ids = render.finish_hits(best_d, best_id, dirs.dtype)
     return dist, ids, jnp.sum(~decided).astype(jnp.int32)
 
 
-def _fallback(m, d, origin, dirs, best_d, best_id, decided, chunk: int, bodyexclude: int):
+def _fallback(m, d, origin, dirs, best_d, best_id, decided, chunk: int, bodyexclude: int, slots):
     """Tiles not decided re-cast against every geom (`render.cast_rays`), `chunk` tiles per loop iteration."""
     t_count, n = dirs.shape[:2]
     chunk = max(1, min(int(chunk), t_count))
@@ -182,7 +184,8 @@ def _fallback(m, d, origin, dirs, best_d, best_id, decided, chunk: int, bodyexcl
         tiles = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
         live = (i * chunk + jnp.arange(chunk)) < todo
         rays = dirs[tiles].reshape(chunk * n, 3)
-        dist, gid = render.cast_rays(m, d, jnp.broadcast_to(origin, rays.shape), rays, bodyexclude=bodyexclude)
+        dist, gid = render.cast_rays(m, d, jnp.broadcast_to(origin, rays.shape), rays, bodyexclude=bodyexclude,
+                                     slots=slots)
         dist = jnp.where(gid >= 0, dist, jnp.inf).reshape(chunk, n)
         gid = gid.reshape(chunk, n)
         # rows past the undecided tiles hold a filler index: their writes are dropped (out of bounds)

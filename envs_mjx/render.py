@@ -145,7 +145,7 @@ def geom_filter(m: mjx.Model, geomgroup: Sequence[int] = (), flg_static: bool = 
 
 def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Array,
               bodyexclude: Sequence[int] | int = -1, geomgroup: Sequence[int] = (),
-              flg_static: bool = True) -> tuple[jax.Array, jax.Array]:
+              flg_static: bool = True, slots: np.ndarray | None = None) -> tuple[jax.Array, jax.Array]:
     """**contract** (dist (R,), geom_id (R,) int32) of R rays, equal to `mjx.ray` ray by ray.
 
     origins, directions: (R, 3) world frame. As in mjx.ray, directions need not be unit: `dist` is the
@@ -153,7 +153,8 @@ def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Arr
     -1 / -1 on a miss. geomgroup, flg_static and bodyexclude (static ints) filter geoms as in mjx.ray, and
     geoms with alpha 0 and no material (or a transparent material) are invisible. For one environment:
     vmap it over a batch. Meshes are not supported (ValueError); cylinders and height fields are skipped
-    like mjx.ray does.
+    like mjx.ray does. slots: optional static (ngeom,) bool, the geoms that can be hit at all (`candidate_geoms`):
+    the others are not tested (equal results when they are invisible, e.g. parked slots).
     """
     origins = jnp.asarray(origins)
     directions = jnp.asarray(directions)
@@ -161,7 +162,7 @@ def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Arr
         raise ValueError(f"origins, directions: expected two (R, 3) arrays, got {origins.shape} and "
                          f"{directions.shape}")
     gtype = np.asarray(m.geom_type)
-    keep = geom_filter(m, geomgroup, flg_static, bodyexclude)
+    keep = candidate_geoms(m, slots, geom_filter(m, geomgroup, flg_static, bodyexclude))
     if np.any(keep & (gtype == _MESH)):
         raise ValueError("m.geom_type: cast_rays handles plane, sphere, capsule, ellipsoid and box geoms; "
                          "this model has meshes (use mjx.ray)")
@@ -184,6 +185,18 @@ def cast_rays(m: mjx.Model, d: mjx.Data, origins: jax.Array, directions: jax.Arr
         gid = jnp.asarray(ids, jnp.int32)[arg]
         best_d, best_id = merge_type(best_d, best_id, dmin, gid)
     return finish_hits(best_d, best_id, origins.dtype)
+
+
+def candidate_geoms(m: mjx.Model, slots: np.ndarray | None, keep: np.ndarray) -> np.ndarray:
+    """keep (ngeom,) static bool restricted to `slots` ((G,) bool over the first G geoms, the scene slots; the
+    geoms after them, the agent's, keep their filter), or keep itself for slots None."""
+    if slots is None:
+        return keep
+    slots = np.asarray(slots, bool)
+    if slots.ndim != 1 or slots.size > keep.size:
+        raise ValueError(f"slots: expected a (G,) bool mask over at most ngeom = {keep.size} slots, got shape "
+                         f"{slots.shape}")
+    return keep & np.concatenate([slots, np.ones(keep.size - slots.size, bool)])
 
 
 def visible_geoms(m: mjx.Model) -> jax.Array:
@@ -294,11 +307,12 @@ def check_render_config(c: RenderConfig):
 
 
 def cast_panorama(m: mjx.Model, d: mjx.Data, origin: jax.Array, dirs: jax.Array, c: RenderConfig,
-                  bodyexclude: int = -1, with_fallback: bool = False):
+                  bodyexclude: int = -1, with_fallback: bool = False, slots: np.ndarray | None = None):
     """(dist (R,), geom_id (R,)) of the panorama's rays dirs (R = K*H*W, 3) from origin (3,), equal to
     `cast_rays`: RenderConfig.caster 'dense' tests every ray against every geom, 'tiled' uses
     `envs_mjx.ray_tiles` (culled per tile, exact). views_per_pass views at a time (lax.map over the rest) bound
-    the intermediates. with_fallback: also () int32, the tiles the tiled caster re-cast in full (0 if dense)."""
+    the intermediates. with_fallback: also () int32, the tiles the tiled caster re-cast in full (0 if dense).
+    slots: the scene slots tested at all (cast_rays), e.g. NavEnv.render_slots."""
     per = check_render_config(c)
     k = c.num_views
     if c.caster == "tiled":
@@ -307,13 +321,14 @@ def cast_panorama(m: mjx.Model, d: mjx.Data, origin: jax.Array, dirs: jax.Array,
         tiles = ray_tiles.to_tiles(dirs, k, c.height, c.width, th, tw)
 
         def one(tdirs):
-            return ray_tiles.cast_tiles(m, d, origin, tdirs, tuple(c.tile_candidates), c.fallback_tiles, bodyexclude)
+            return ray_tiles.cast_tiles(m, d, origin, tdirs, tuple(c.tile_candidates), c.fallback_tiles, bodyexclude,
+                                        slots)
     else:
         tiles = dirs.reshape(k, -1, 3)
 
         def one(vdirs):
             r = vdirs.reshape(-1, 3)
-            dist, gid = cast_rays(m, d, jnp.broadcast_to(origin, r.shape), r, bodyexclude=bodyexclude)
+            dist, gid = cast_rays(m, d, jnp.broadcast_to(origin, r.shape), r, bodyexclude=bodyexclude, slots=slots)
             return dist, gid, jnp.int32(0)
     if per == k:
         dist, gid, fb = one(tiles)
@@ -356,7 +371,8 @@ def shade(m: mjx.Model, d: mjx.Data, origins, directions, dist, geom_id) -> jax.
 
 def render_panorama(m: mjx.Model, d: mjx.Data, pose: jax.Array, render_cfg: RenderConfig,
                     camera_height: float, geom_class: jax.Array | None = None,
-                    geom_object: jax.Array | None = None, bodyexclude: int = -1) -> dict[str, jax.Array]:
+                    geom_object: jax.Array | None = None, bodyexclude: int = -1,
+                    slots: np.ndarray | None = None) -> dict[str, jax.Array]:
     """Panoramic observation of one environment from pose (3,) = (x, y, yaw) at camera_height.
 
     Returns rgb (K, H, W, 3) float32 in [0, 1]; depth (K, H, W) float32 metres, the z-depth along each
@@ -365,8 +381,8 @@ def render_panorama(m: mjx.Model, d: mjx.Data, pose: jax.Array, render_cfg: Rend
     [0, 1]; semantic (K, H, W) int32 = geom_class[hit geom] and instance (K, H, W) int32 =
     geom_object[hit geom] (-1 on a miss, or where the arrays are not given); geom (K, H, W) int32 hit geom
     id (-1 on a miss). geom_class / geom_object: (ngeom,) per-geom lookup arrays (pad rows past the scene
-    slots with -1). bodyexclude: body whose geoms are invisible (the agent's own body). Jittable and
-    vmappable over environments.
+    slots with -1). bodyexclude: body whose geoms are invisible (the agent's own body). slots: the scene slots
+    tested at all (`cast_rays`; NavEnv.render_slots). Jittable and vmappable over environments.
     """
     c = render_cfg
     k, h, w = c.num_views, c.height, c.width
@@ -378,7 +394,7 @@ def render_panorama(m: mjx.Model, d: mjx.Data, pose: jax.Array, render_cfg: Rend
     dirs = jnp.stack([cy * local[:, 0] - sy * local[:, 1], sy * local[:, 0] + cy * local[:, 1], local[:, 2]], -1)
     origin = jnp.stack([pose[0], pose[1], jnp.asarray(camera_height, pose.dtype)])
     origins = jnp.broadcast_to(origin, dirs.shape)
-    dist, gid = cast_panorama(m, d, origin, dirs, c, bodyexclude)
+    dist, gid = cast_panorama(m, d, origin, dirs, c, bodyexclude, slots=slots)
     rgb = shade(m, d, origins, dirs, dist, gid)
     depth = jnp.where(gid >= 0, dist, c.max_depth)
     depth = jnp.clip(depth, c.min_depth, c.max_depth)

@@ -41,6 +41,29 @@ def slot_types(cfg: SceneConfig) -> np.ndarray:
     return np.concatenate([np.full(n, t, np.int32) for t, n in slot_counts(cfg).items()])
 
 
+def slot_limit_mask(cfg: SceneConfig, limits: tuple[int, ...]) -> np.ndarray:
+    """(G,) bool: the slots within `limits` (per type in SLOT_ORDER: the first limits[i] slots of that type's block;
+    () = every slot). A house fills each type's block from its start (`scenes._fill_slots`), so the slots past a
+    limit that covers every house's count are parked in all of them."""
+    counts = slot_counts(cfg)
+    if not limits:
+        return np.ones(sum(counts.values()), bool)
+    if len(limits) != len(SLOT_ORDER) or any(int(n) < 0 for n in limits):
+        raise ValueError(f"render.slot_limits: expected () or {len(SLOT_ORDER)} ints >= 0 (boxes, spheres, capsules, "
+                         f"ellipsoids), got {tuple(limits)}")
+    return np.concatenate([np.arange(n) < int(lim) for n, lim in zip(counts.values(), limits)])
+
+
+def slot_usage(geom_type: np.ndarray, geom_mask: np.ndarray) -> tuple[int, ...]:
+    """Per type in SLOT_ORDER, how far into its block a house's used slots reach: the smallest slot_limits that
+    renders every used slot of the house (geom_type, geom_mask (G,) in the slot layout)."""
+    out = []
+    for t in SLOT_ORDER:
+        used = np.asarray(geom_mask, bool)[np.asarray(geom_type) == t]
+        out.append(int(np.flatnonzero(used)[-1]) + 1 if used.any() else 0)
+    return tuple(out)
+
+
 @dataclass
 class Room:
     room_id: int

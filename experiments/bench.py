@@ -128,16 +128,21 @@ def _env_setup(args, physics: str = "mjx"):
     navigation graphs, stack_episodes)."""
     from envs_mjx import navgraph as ng
     from envs_mjx.env import NavEnv, stack_episodes
+    from envs_mjx.scene_types import slot_usage
     from envs_mjx.scenes import generate_house
     from experiments.configs import get_config
 
     cfg = get_config(args.config, args.set).env
     cfg = dataclasses.replace(cfg, physics=physics, render=dataclasses.replace(
         cfg.render, num_views=args.views, height=args.hw, width=args.hw))
+    scenes = [generate_house(seed, cfg.scene) for seed in range(args.houses)]
+    if cfg.render.slots == "dataset" and not cfg.render.slot_limits:
+        # as training resolves it over its dataset (experiments.train_data.env_config): over these houses
+        limits = np.max([slot_usage(s.geom_type, s.geom_mask) for s in scenes], 0)
+        cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, slot_limits=tuple(int(n) for n in limits)))
     env = NavEnv(cfg)
     eps, graphs = [], []
-    for seed in range(args.houses):
-        scene = generate_house(seed, cfg.scene)
+    for scene in scenes:
         g = ng.build_navgraph(scene, cfg.agent.radius)
         vp = g.viewpoints[g.vp_mask]
         eps.append(env.episode_arrays(scene, (vp[0, 0], vp[0, 1], 0.0), vp[-1], navgraph=g))
@@ -154,8 +159,9 @@ def _env_parts(text: str) -> list[str]:
 
 
 def _panorama_casters(env, cfg):
-    """{name: jitted vmapped (state) -> (dist, ids, fallback tiles)} for the tiled caster (the env's) and the
-    brute-force one (every ray against every slot), both through `render.cast_panorama`; and world_rays."""
+    """{name: jitted vmapped (state) -> (dist, ids, fallback tiles)} through `render.cast_panorama`: the tiled and
+    the dense caster over the env's slots (render.slot_limits: the slots the houses use), and the brute-force
+    baseline, the dense caster over every slot (parked ones included); and mjx_ray, the reference."""
     from envs_mjx import render
     local = jnp.asarray(render.panorama_rays(cfg.render))
     cam_h = cfg.agent.camera_height
@@ -165,11 +171,11 @@ def _panorama_casters(env, cfg):
         d = jnp.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], -1)
         return jnp.stack([state.pose[0], state.pose[1], jnp.float32(cam_h)]), d
 
-    def caster(rcfg):
+    def caster(rcfg, slots):
         def cast(state):
             o, d = world_rays(state)
             return render.cast_panorama(env.model(state.episode), state.data, o, d, rcfg, env.agent_body,
-                                        with_fallback=True)
+                                        with_fallback=True, slots=slots)
         return jax.jit(jax.vmap(cast))
 
     def ref(state):
@@ -178,8 +184,9 @@ def _panorama_casters(env, cfg):
                                           bodyexclude=env.agent_body)
 
     rc = cfg.render
-    return dict(tiled=caster(dataclasses.replace(rc, caster="tiled")),
-                dense=caster(dataclasses.replace(rc, caster="dense")), mjx_ray=jax.jit(jax.vmap(ref)))
+    return dict(tiled=caster(dataclasses.replace(rc, caster="tiled"), env.render_slots),
+                dense=caster(dataclasses.replace(rc, caster="dense"), env.render_slots),
+                dense_all=caster(dataclasses.replace(rc, caster="dense"), None), mjx_ray=jax.jit(jax.vmap(ref)))
 
 
 def _rollout_fn(env):
@@ -208,7 +215,8 @@ def _run_env(args) -> dict:
                actions_per_call=n_act, substeps_per_action=cfg.agent.physics_substeps,
                solver_iterations=cfg.agent.solver_iterations, kinematic_substeps=cfg.agent.kinematic_substeps,
                kinematic_passes=cfg.agent.kinematic_passes, tile_candidates=list(cfg.render.tile_candidates),
-               tile_size=cfg.render.tile_size, geoms=int(env.mj_model.ngeom), results=[])
+               tile_size=cfg.render.tile_size, geoms=int(env.mj_model.ngeom), slot_limits=list(cfg.render.slot_limits),
+               slots_rendered=int(env.render_slots.sum()), slots=int(env.num_slots), results=[])
     for b in batches:
         ep = stack_episodes([eps[i % len(eps)] for i in range(b)])
         state = jax.block_until_ready(fns["reset"](jax.random.split(jax.random.PRNGKey(0), b), ep))
@@ -244,17 +252,21 @@ def _run_env(args) -> dict:
 
 
 def _render_row(row, fns, casters, state, b, rays_per_env, args):
-    """row['render']: env.observe (the tiled caster and shading) and the two casters side by side, plus
-    vmapped mjx.ray where batch * rays <= --ref-max-rays."""
+    """row['render']: env.observe (its caster and shading), the tiled and dense casters over the used slots and the
+    brute-force dense caster over every slot side by side, plus vmapped mjx.ray where batch * rays <=
+    --ref-max-rays."""
     first, run, _ = _timed(fns["observe"], state, repeats=args.repeats)
     r = row["render"] = dict(observe_compile_s=first - run, observe_call_s=run, panoramas_per_s=b / run)
     got = {}
-    for name in ("tiled", "dense"):
+    for name in ("tiled", "dense", "dense_all"):
         first, run, got[name] = _timed(casters[name], state, repeats=args.repeats)
         r[name] = dict(compile_s=first - run, call_s=run, panoramas_per_s=b / run, rays_per_s=b * rays_per_env / run)
     r["tiled"]["fallback_tiles_per_panorama"] = float(np.mean(np.asarray(got["tiled"][2])))
     r["tiled_speedup_vs_dense"] = r["dense"]["call_s"] / r["tiled"]["call_s"]
+    r["tiled_speedup_vs_dense_all"] = r["dense_all"]["call_s"] / r["tiled"]["call_s"]
+    r["dense_speedup_vs_dense_all"] = r["dense_all"]["call_s"] / r["dense"]["call_s"]
     r["tiled_ids_equal_dense"] = float(np.mean(np.asarray(got["tiled"][1]) == np.asarray(got["dense"][1])))
+    r["dense_ids_equal_dense_all"] = float(np.mean(np.asarray(got["dense"][1]) == np.asarray(got["dense_all"][1])))
     if b * rays_per_env <= args.ref_max_rays:
         first, run, (dist_r, id_r) = _timed(casters["mjx_ray"], state, repeats=max(1, args.repeats // 2))
         r["mjx_ray"] = dict(compile_s=first - run, call_s=run, rays_per_s=b * rays_per_env / run,
@@ -352,8 +364,8 @@ def _kinematic_check(args, env, env_k, eps, stack_episodes, fns, steps: int = 50
 
 
 _HEADER = (f"{'batch':>5} | {'mjx st/s':>9} {'ms/step':>7} {'loop x':>6} {'compile':>7} | {'kin st/s':>9} "
-           f"{'x mjx':>6} {'compile':>7} | {'pano/s':>8} {'tiled/s':>8} {'dense/s':>8} {'x':>5} {'fb':>5} "
-           f"{'compile':>7} | {'mjx.ray x':>9}")
+           f"{'x mjx':>6} {'compile':>7} | {'pano/s':>8} {'tiled/s':>8} {'dense/s':>8} {'all/s':>8} {'x all':>5} "
+           f"{'fb':>5} {'compile':>7} | {'mjx.ray x':>9}")
 
 
 def _print_row(row, _printed=[False]):
@@ -362,13 +374,14 @@ def _print_row(row, _printed=[False]):
         print("-" * len(_HEADER))
         _printed[0] = True
     p, k, r = row.get("mjx", {}), row.get("kinematic", {}), row.get("render", {})
-    t, dn = r.get("tiled", {}), r.get("dense", {})
+    t, dn, da = r.get("tiled", {}), r.get("dense", {}), r.get("dense_all", {})
     f = lambda x, w, fmt=".3g": f"{x:>{w}{fmt}}" if x is not None else f"{'-':>{w}}"
     print(f"{row['batch']:>5} | {f(p.get('env_steps_per_s'), 9)} {f(p.get('ms_per_mjx_step'), 7, '.2f')} "
           f"{f(p.get('batched_vs_loop'), 6, '.2f')} {f(p.get('compile_s'), 7, '.1f')} | "
           f"{f(k.get('env_steps_per_s'), 9)} {f(k.get('speedup_vs_mjx'), 6, '.1f')} {f(k.get('compile_s'), 7, '.1f')} | "
           f"{f(r.get('panoramas_per_s'), 8)} {f(t.get('panoramas_per_s'), 8)} {f(dn.get('panoramas_per_s'), 8)} "
-          f"{f(r.get('tiled_speedup_vs_dense'), 5, '.1f')} {f(t.get('fallback_tiles_per_panorama'), 5, '.1f')} "
+          f"{f(da.get('panoramas_per_s'), 8)} {f(r.get('tiled_speedup_vs_dense_all'), 5, '.1f')} "
+          f"{f(t.get('fallback_tiles_per_panorama'), 5, '.1f')} "
           f"{f(t.get('compile_s'), 7, '.1f')} | {f(r.get('tiled_speedup_vs_mjx_ray'), 9, '.1f')}", flush=True)
 
 

@@ -68,7 +68,7 @@ from . import parallel
 from .fault_injection import FINETUNE_TERMS, INTERMEDIATE_TERMS, PRETRAIN_TERMS, inject_nan
 from .finetune_rollout import finetune_rollout
 from .pose_packing import pack_indices, pack_size, packed_states
-from .train_data import TrainData, episode_batch
+from .train_data import TrainData, env_config, episode_batch
 from .train_waypoints import external_source, load_predictor
 
 __all__ = ["TASKS", "PERCEPTION_MODULES", "TrainFns", "make_train", "jit_steps", "compiled_steps", "program_config",
@@ -208,7 +208,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
     whose 'data' axis splits the mini-batch (None: no sharding constraints). text_params: the text encoder to
     start from (default: model.init's, i.e. MiniLM or a random BERT per cfg.model.text_encoder)."""
     mcfg, tcfg = cfg.model, cfg.train
-    env = make_env(cfg.env)
+    env = make_env(env_config(cfg))
     spec = target_spec(mcfg, cfg.data, cfg.env.scene)
     tok = text_lib.load_tokenizer()
     special = text_lib.special_token_ids(tok)

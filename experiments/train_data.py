@@ -29,7 +29,7 @@ from envs_mjx.navgraph import distance_fields
 from envs_mjx.targets import HouseTables
 
 __all__ = ["TrainData", "EpisodeExtras", "load_train_data", "episode_batch", "data_dir", "num_episodes",
-           "text_length"]
+           "text_length", "env_config"]
 
 
 class TrainData(NamedTuple):
@@ -80,6 +80,41 @@ def data_dir(cfg) -> Path:
     return dataset_dir(cfg)
 
 
+def env_config(cfg, root=None):
+    """cfg.env with its renderer's slot limits resolved: for env.render.slots = 'dataset' (and no explicit
+    env.render.slot_limits) the smallest limits that cover every house of the dataset in data/NAME (or root), all
+    splits, so the casters skip the slots every house leaves parked; otherwise cfg.env as it is. The compiled
+    programs (training, evaluation) build their NavEnv from this."""
+    import dataclasses
+    render = cfg.env.render
+    if render.slots != "dataset" or render.slot_limits:
+        return cfg.env
+    root = Path(root) if root is not None else data_dir(cfg)
+    return dataclasses.replace(cfg.env, render=dataclasses.replace(render, slot_limits=dataset_slot_usage(root)))
+
+
+_SLOT_USAGE: dict = {}
+
+
+def dataset_slot_usage(root) -> tuple[int, ...]:
+    """Per slot type (envs_mjx.scene_types.SLOT_ORDER) the furthest slot any house of the dataset in root uses
+    (`scene_types.slot_usage`, maximised over its houses), cached per manifest version."""
+    from envs_mjx.scene_types import slot_usage
+    manifest = Path(root) / ds.MANIFEST
+    if not manifest.is_file():
+        raise FileNotFoundError(f"{manifest}: env.render.slots = 'dataset' needs the dataset built first "
+                                f"(python -m experiments.build_dataset)")
+    key = (str(Path(root).resolve()), manifest.stat().st_mtime_ns)
+    if key not in _SLOT_USAGE:
+        seeds = sorted({int(s) for v in ds.load_manifest(root)["house_seeds"].values() for s in v})
+        limits = np.zeros(4, int)
+        for s in seeds:
+            with np.load(Path(root) / "houses" / f"{ds.house_stem(s)}.npz") as z:
+                limits = np.maximum(limits, slot_usage(z["geom_type"], z["geom_mask"]))
+        _SLOT_USAGE[key] = tuple(int(n) for n in limits)
+    return _SLOT_USAGE[key]
+
+
 def num_episodes(data: TrainData) -> int:
     return int(data.ep_house.shape[0])
 
@@ -117,7 +152,7 @@ def load_train_data(cfg, split: str = "train", family: str | None = None, root=N
     rows = {ds.house_stem(s): k for k, s in enumerate(seeds)}
     house_rows = {ep.scene_id: rows[ds.house_stem(ds.seed_of(ep.scene_id))] for ep in episodes}
 
-    env = NavEnv(cfg.env)
+    env = NavEnv(env_config(cfg, root))
     model_fields, gclass, gobj, gbounds, navs = [], [], [], [], []
     for s in seeds:
         rec = ds.load_house(root, s)

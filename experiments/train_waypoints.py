@@ -31,7 +31,7 @@ from p3nav_jax.optim import adamw_init, adamw_update
 
 from .configs import add_config_arguments, get_config, to_dict
 from .pose_packing import packed_states
-from .train_data import episode_batch, load_train_data, num_episodes
+from .train_data import env_config, episode_batch, load_train_data, num_episodes
 from .user_errors import check_output_dir, cli_main
 
 __all__ = ["KIND", "ARCHITECTURE", "optim_config", "make_step", "train_predictor", "load_predictor", "predictor_shapes",
@@ -75,7 +75,7 @@ def sample_poses(key, ref_path, ref_mask, start):
 
 def make_step(cfg):
     """step(state {'params', 'opt', 'key'}, data: TrainData) -> (state, {'loss', 'grad_norm', 'lr'}), jittable."""
-    env = make_env(cfg.env)
+    env = make_env(env_config(cfg))
     spec = target_spec(cfg.model, cfg.data, cfg.env.scene)
     ocfg, pcfg, mcfg = optim_config(cfg), cfg.predictor, cfg.model
 

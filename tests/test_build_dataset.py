@@ -173,3 +173,22 @@ def test_goals_per_start_and_the_shared_start_count(built):
             assert max(sizes) <= k[fam]
             if fam == "SynR2R-CE" and split == "train":
                 assert sizes.count(k[fam]) >= len(sizes) - 1 and shared >= len(raw) // 2
+
+
+def test_dataset_slot_limits_cover_every_house(built):
+    """env.render.slots = 'dataset' (tiny's) resolves to the furthest slot of each type any house of the dataset,
+    every split, uses (recomputed here from the generator's scenes), and 'all' leaves the env config alone."""
+    from envs_mjx.scene_types import slot_usage
+    from experiments.train_data import env_config
+    root = built
+    seeds = sorted({int(s) for v in ds.load_manifest(root)["house_seeds"].values() for s in v})
+    want = np.max([slot_usage(h.geom_type, h.geom_mask) for h in (scenes.generate_house(s, CFG.env.scene)
+                                                                  for s in seeds)], 0)
+    assert CFG.env.render.slots == "dataset"
+    got = env_config(CFG, root).render.slot_limits
+    assert got == tuple(want.tolist()) and sum(got) < sum(CFG.env.scene.__dict__[k] for k in
+                                                          ("max_boxes", "max_spheres", "max_capsules", "max_ellipsoids"))
+    everything = get_config("tiny", ["env.render.slots=all"])
+    assert env_config(everything, root) is everything.env
+    explicit = get_config("tiny", ["env.render.slot_limits=(100,12,12,12)"])
+    assert env_config(explicit, root).render.slot_limits == (100, 12, 12, 12)

@@ -387,3 +387,69 @@ def test_bad_inputs(templates):
         render.render_panorama(m, d, jnp.zeros(2), RCFG, 1.25)
     with pytest.raises(ValueError, match="RenderConfig"):
         render.panorama_rays(dataclasses.replace(RCFG, hfov_deg=180.0))
+
+
+# --------------------------------------------------------------------------------------- slot limits
+@pytest.mark.parametrize("caster", ["dense", "tiled"])
+def test_slot_limits_render_the_same_panorama(templates, caster):
+    """The casters restricted to the slots two generated houses use (render.slot_limits = their
+    scene_types.slot_usage) give bit-identical depth and geom ids to every-slot casting, from navigation-graph
+    viewpoints at random yaws: the skipped slots are parked and invisible. The limits drop most of tiny's slots, so
+    the restriction is not vacuous."""
+    from envs_mjx import navgraph as ng
+    from envs_mjx.scene_types import slot_limit_mask, slot_usage
+    template = templates["tiny"]
+    body = mjcf.agent_ids(template)["body"]
+    scenes = [_house(s) for s in (0, 1)]
+    limits = tuple(np.max([slot_usage(s.geom_type, s.geom_mask) for s in scenes], 0).tolist())
+    slots = slot_limit_mask(TINY, limits)
+    assert slots.sum() < 0.7 * slots.size
+    cfg = dataclasses.replace(TILED, caster=caster)
+    local = jnp.asarray(render.panorama_rays(cfg))
+
+    def cast(m, d, origin, yaw, slots):
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        dirs = jnp.stack([c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1], local[:, 2]], -1)
+        return render.cast_panorama(m, d, origin, dirs, cfg, body, slots=slots)
+
+    full, limited = jax.jit(lambda *a: cast(*a, None)), jax.jit(lambda *a: cast(*a, slots))
+    rng = np.random.default_rng(7)
+    for scene in scenes:
+        g = ng.build_navgraph(scene, 0.1)
+        vp = g.viewpoints[g.vp_mask]
+        m, d = scene_model(scene, template, agent_pose=(*vp[0], 0.0))
+        for i in rng.choice(len(vp), 2, replace=False):
+            args = (m, d, jnp.asarray([*vp[i], 1.25], jnp.float32), jnp.float32(rng.uniform(-np.pi, np.pi)))
+            (d0, i0), (d1, i1) = full(*args), limited(*args)
+            np.testing.assert_array_equal(np.asarray(i1), np.asarray(i0))
+            np.testing.assert_array_equal(np.asarray(d1), np.asarray(d0))
+            assert (np.asarray(i0) >= 0).all()
+
+
+def test_slot_limit_mask_and_usage():
+    from envs_mjx.scene_types import slot_limit_mask, slot_usage
+    counts = list(slot_counts(TOY).values())                   # 12, 2, 2, 2
+    mask = slot_limit_mask(TOY, (3, 0, 2, 1))
+    starts = np.cumsum([0] + counts[:-1])
+    for start, n, lim in zip(starts, counts, (3, 0, 2, 1)):
+        assert mask[start:start + n].tolist() == [True] * lim + [False] * (n - lim)
+    assert slot_limit_mask(TOY, ()).all() and slot_limit_mask(TOY, ()).size == sum(counts)
+    scene = toy_scene(0)
+    usage = slot_usage(scene.geom_type, scene.geom_mask)
+    # the hand-built room: 7 walls, floor and ceiling boxes plus a table, one of each other type
+    assert usage[1:] == (1, 1, 1) and usage[0] == int((scene.geom_mask & (scene.geom_type == GEOM_BOX)).sum())
+    with pytest.raises(ValueError, match="render.slot_limits"):
+        slot_limit_mask(TOY, (1, 2))
+
+
+def test_a_house_beyond_the_slot_limits_is_refused():
+    from envs_mjx.config import EnvConfig
+    from envs_mjx.env import NavEnv
+    from envs_mjx.scene_types import slot_usage
+    scene = _house(0)
+    usage = slot_usage(scene.geom_type, scene.geom_mask)
+    env = NavEnv(EnvConfig(scene=TINY, render=dataclasses.replace(RCFG, slot_limits=usage)))
+    env.episode_arrays(scene, (0.0, 0.0, 0.0), (1.0, 1.0))                 # exactly enough
+    tight = NavEnv(EnvConfig(scene=TINY, render=dataclasses.replace(RCFG, slot_limits=(usage[0] - 1, *usage[1:]))))
+    with pytest.raises(ValueError, match=r"render.slot_limits = .*house 0 uses slots up to"):
+        tight.episode_arrays(scene, (0.0, 0.0, 0.0), (1.0, 1.0))

@@ -82,8 +82,10 @@ def derive(base: Config, name: str, **sections) -> Config:
 
 @register("paper")
 def paper() -> Config:
-    # bfloat16 matmuls on the GPU (tensor cores); the presets derived from paper inherit it
-    return Config(name="paper", model=ModelConfig(compute_dtype="bfloat16"))
+    # bfloat16 matmuls on the GPU (tensor cores); the casters skip the slots every house of the dataset leaves
+    # parked (about half of them); the presets derived from paper inherit both
+    return Config(name="paper", model=ModelConfig(compute_dtype="bfloat16"),
+                  env=EnvConfig(render=RenderConfig(slots="dataset")))
 
 
 @register("tiny")
@@ -94,7 +96,7 @@ def tiny() -> Config:
             scene=SceneConfig(min_rooms=3, max_rooms=4, max_objects_per_room=5, max_boxes=160, max_spheres=12,
                               max_capsules=12, max_ellipsoids=12, max_objects=40, max_viewpoints=48),
             agent=AgentConfig(max_move_steps=16, max_path_len=128),
-            render=RenderConfig(num_views=12, height=16, width=16),
+            render=RenderConfig(num_views=12, height=16, width=16, slots="dataset"),
         ),
         model=ModelConfig(d_model=32, n_heads=4, dropout=0.0, bev_size=15,
                           backbone_widths=(8, 16), backbone_blocks=1, depth_bins=16, depth_max=6.0,

@@ -93,6 +93,8 @@ RULES: dict[str, _Rule] = {
     "env.render.num_views": _at_least(1), "env.render.height": _at_least(1), "env.render.width": _at_least(1),
     "env.render.hfov_deg": ((lambda v: 0 < v < 180), "in (0, 180)"), "env.render.max_depth": _positive(),
     "env.render.min_depth": _at_least(0.0),
+    "env.render.slot_limits": ((lambda v: len(v) in (0, 4) and all(n >= 0 for n in v)),
+                               "() or 4 ints >= 0 (boxes, spheres, capsules, ellipsoids)"),
     # model
     "model.d_model": _at_least(1), "model.n_heads": _at_least(1), "model.dropout": _unit(False),
     "model.bev_size": _at_least(1), "model.bev_cell": _positive(),
