@@ -59,9 +59,10 @@ class AgentConfig:
     # walk's penetration unchanged (8 mm) and its poses within 5 mm of 8 iterations' (docs/design.md)
     solver_iterations: int = 2
     # kinematic physics (EnvConfig.physics = "kinematic", envs_mjx.kinematic): moves per FORWARD step and
-    # push-out passes after each
+    # push-out passes after each (2 matched MJX as well as 3 over 2,000 random actions on paper houses once moves
+    # ending inside an obstacle are undone: 99.7 % within 5 cm, at most 0.9 cm overlap; CPU, 2026-12-22)
     kinematic_substeps: int = 4
-    kinematic_passes: int = 3
+    kinematic_passes: int = 2
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,11 @@
 A FORWARD step is `kinematic_substeps` equal moves along the heading; after each, `kinematic_passes` push-out
 passes each move the agent out of its deepest overlap with the house's primitives, horizontally (the agent is
 planar), by the overlap along the contact normal. What remains of a move into a wall is its component along the
-wall: the agent slides, as VLN-CE's navmesh agent and the frictionless MJX agent do. Turning never collides
-(the capsule is symmetric about its axis).
+wall: the agent slides, as VLN-CE's navmesh agent and the frictionless MJX agent do. A move whose push-outs
+leave the agent overlapping something by more than ACCEPT_OVERLAP (and by more than before the move) is undone:
+between two obstacles closer than the agent's diameter the passes only shuttle it from one to the other, and it
+would squeeze into the gap (5.6 cm overlaps in 20k random actions on `paper` houses, H100, 2026-12-22), where the
+navmesh agent and the MJX agent stop. Turning never collides (the capsule is symmetric about its axis).
 
 Distances are between the capsule's vertical axis segment and each primitive (`envs_mjx.primitive_distance`):
 exact for spheres and capsules, and for boxes and ellipsoids whose local z axis is vertical (every house geom:
@@ -21,6 +24,7 @@ from .primitive_distance import (box_closest, scaled_nearest, segment_ellipsoid,
 from .scene_types import GEOM_BOX, GEOM_CAPSULE, GEOM_ELLIPSOID, GEOM_SPHERE
 
 _TINY = 1e-9
+ACCEPT_OVERLAP = 0.01   # metres: a substep ending deeper than this in an obstacle (and deeper than it began) is undone
 _MIN_HORIZONTAL = 0.2    # a contact normal this close to vertical pushes at most 1 / 0.2^2 = 25x its overlap
 
 
@@ -83,9 +87,15 @@ def push_out(types, xy, z_range, radius: float, xpos, xmat, size):
 
 def slide(types, xy, delta, z_range, radius: float, xpos, xmat, size, substeps: int, passes: int):
     """**contract** xy (2,) after moving by delta (2,) in `substeps` equal moves, each followed by `passes`
-    push-outs (unrolled: straight-line code)."""
+    push-outs and undone where it still ends more than ACCEPT_OVERLAP (and more than it began) inside an obstacle
+    (unrolled: straight-line code)."""
+    before = deepest_overlap(types, xy, z_range, radius, xpos, xmat, size)[0]
     for _ in range(substeps):
-        xy = xy + delta / substeps
+        moved = xy + delta / substeps
         for _ in range(passes):
-            xy = push_out(types, xy, z_range, radius, xpos, xmat, size)
+            moved = push_out(types, moved, z_range, radius, xpos, xmat, size)
+        after = deepest_overlap(types, moved, z_range, radius, xpos, xmat, size)[0]
+        ok = after <= jnp.maximum(before, ACCEPT_OVERLAP)
+        xy = jnp.where(ok, moved, xy)
+        before = jnp.where(ok, after, before)
     return xy

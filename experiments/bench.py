@@ -350,13 +350,20 @@ def _kinematic_check(args, env, env_k, eps, stack_episodes, fns, steps: int = 50
     prev = jnp.concatenate([st.pose[:, None], poses[:, :-1]], 1)
     got = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0))))(st, prev, jnp.asarray(actions))
     ov = jax.jit(jax.vmap(jax.vmap(overlap, in_axes=(None, 0))))
-    ov_mjx, ov_kin = np.asarray(ov(st, poses)), np.asarray(ov(st, got))
+    ov_mjx, ov_kin, ov_start = np.asarray(ov(st, poses)), np.asarray(ov(st, got)), np.asarray(ov(st, prev))
     err = np.linalg.norm(np.asarray(got)[..., :2] - np.asarray(poses)[..., :2], axis=-1)
     hit = np.asarray(collided)
+    worst = np.unravel_index(np.argmax(ov_kin), ov_kin.shape)
     res = dict(actions=int(err.size), within_5cm=float(np.mean(err < 0.05)),
                collided_actions=int(hit.sum()), collided_within_5cm=float(np.mean(err[hit] < 0.05)) if hit.any() else None,
                max_position_diff=float(err.max()), max_overlap_kinematic=float(ov_kin.max()),
-               max_overlap_mjx=float(ov_mjx.max()), seconds=time.perf_counter() - t0)
+               max_overlap_mjx=float(ov_mjx.max()), over_2cm_kinematic=int((ov_kin > 0.02).sum()),
+               over_2cm_mjx=int((ov_mjx > 0.02).sum()), over_2cm_start=int((ov_start > 0.02).sum()),
+               # the worst kinematic end pose: its action, its start pose's overlap (the MJX walk's pose) and MJX's
+               worst_kinematic=dict(action=int(actions[worst]), start_overlap=float(ov_start[worst]),
+                                    mjx_overlap=float(ov_mjx[worst]), start_pose=np.asarray(prev)[worst].tolist(),
+                                    house=int(worst[0] % len(eps))),
+               seconds=time.perf_counter() - t0)
     print(f"kinematic vs MJX over {res['actions']} actions: within 5 cm {res['within_5cm']:.4f} "
           f"(collided: {res['collided_actions']}, within 5 cm {res['collided_within_5cm']}), max overlap "
           f"kinematic {res['max_overlap_kinematic']:.4f} m, MJX {res['max_overlap_mjx']:.4f} m", flush=True)

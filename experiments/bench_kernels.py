@@ -7,7 +7,10 @@ matching  Hungarian matching of the detection loss at the config's padded sizes:
           Variants (method/layout): dijkstra/scan (the old path: the while-loop solver once per planning step
           over the batch, steps in a lax.scan), closure/scan (the new solver in the same layout), closure/batched
           (the new solver over every pose at once, `masked_assignment_batched`), dijkstra/batched. Every variant's
-          optimum is checked against the first one's.
+          optimum is checked against scipy's `linear_sum_assignment` (float64, on the host) problem by problem:
+          `max_rel_optimum_diff` and `wrong_problems` (relative gap > 1e-5) per row; a wrong variant is reported,
+          not fatal (on an H100 the dijkstra solver got 12 of 180 problems wrong, 2026-12-22, while closure, the
+          training default, was exact on all).
 graph     graph memory at graph_max_nodes slots, `graphs` random graphs (vmapped): all-pairs distances by
           Floyd-Warshall (old) and min-plus squaring (new); hop lists by the serial scan (old) and pointer
           doubling (new), to a random target per graph. Results are checked to agree.
@@ -113,22 +116,35 @@ def estimated_launches(row: dict) -> int | None:
     return row["expanded"] + per_iter[0] * row["dijkstra_iterations"] + per_iter[1] * row["augment_iterations"]
 
 
+def scipy_optima(cost, col_mask) -> np.ndarray:
+    """(T, B) float64 optimum of each problem among its valid ground-truth columns (scipy, the reference)."""
+    from scipy.optimize import linear_sum_assignment
+    c, k = np.asarray(cost, np.float64), np.asarray(col_mask).sum(-1)
+    out = np.zeros(c.shape[:2])
+    for t, b in np.ndindex(*out.shape):
+        if k[t, b]:
+            r, cc = linear_sum_assignment(c[t, b, :, :k[t, b]])
+            out[t, b] = c[t, b][r, cc].sum()
+    return out
+
+
 def bench_matching(cfg, batch: int, poses: int, repeats: int, variants) -> dict:
     n, m = cfg.model.num_object_queries, cfg.data.max_target_objects
     args = matching_inputs(n, m, batch, poses)
-    rows, ref = [], None
+    ref = scipy_optima(args[0], args[2])
+    rows = []
     for v in variants:
         row, out = _measure(v, matching_program(v), args, repeats)
         method, layout = v.split("/")
         if method == "dijkstra":
             row.update(dijkstra_loop_runs(args, layout))
         row["launched"] = estimated_launches(row)
-        total = matched_total(args[0], out)
-        if ref is None:
-            ref = total
-        row["max_rel_optimum_diff"] = float(np.max(np.abs(total - ref) / np.maximum(np.abs(ref), 1.0)))
-        if row["max_rel_optimum_diff"] > 1e-5:
-            raise AssertionError(f"matching {v}: optimum differs from {variants[0]} by {row['max_rel_optimum_diff']}")
+        gap = np.abs(matched_total(args[0], out) - ref) / np.maximum(np.abs(ref), 1.0)
+        row["max_rel_optimum_diff"] = float(gap.max())
+        row["wrong_problems"] = int((gap > 1e-5).sum())
+        if row["wrong_problems"]:
+            print(f"matching {v}: {row['wrong_problems']} of {gap.size} problems off scipy's optimum "
+                  f"(up to {row['max_rel_optimum_diff']:.3g} relative)", flush=True)
         rows.append(row)
     return {"shape": [n, m], "batch": batch, "poses": poses, "rows": rows}
 
@@ -181,15 +197,16 @@ def bench_graph(cfg, graphs: int, repeats: int) -> dict:
 # ----------------------------------------------------------------------------------------------- table
 def format_table(results: dict) -> str:
     head = (f"{'part':<9} {'variant':<20} {'compile s':>9} {'call ms':>9} {'kernels':>8} {'launched':>9} "
-            f"{'while':>5} {'data-dep':>8} {'host syncs':>10}")
+            f"{'while':>5} {'data-dep':>8} {'host syncs':>10} {'wrong':>5}")
     lines = [head, "-" * len(head)]
     for part, res in results.items():
         for r in res["rows"]:
             lines.append(f"{part:<9} {r['name']:<20} {r['compile_s']:>9.2f} {1e3 * r['call_s']:>9.3f} "
                          f"{r['kernels']:>8} {_fmt(r['launched']):>9} {r['while_loops']:>5} "
-                         f"{r['data_dependent_loops']:>8} {r.get('host_syncs', 0):>10}")
+                         f"{r['data_dependent_loops']:>8} {r.get('host_syncs', 0):>10} {_fmt(r.get('wrong_problems')):>5}")
     lines.append("kernels: in the program text; launched: per call (loop bodies times trip counts, data-dependent "
-                 "loops times the iterations they ran); host syncs: loop conditions read back per call")
+                 "loops times the iterations they ran); host syncs: loop conditions read back per call; wrong: "
+                 "matching problems off scipy's optimum")
     for part, res in results.items():
         for old, new in _pairs(part, [r["name"] for r in res["rows"]]):
             ro, rn = (next(r for r in res["rows"] if r["name"] == x) for x in (old, new))

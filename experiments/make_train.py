@@ -517,7 +517,9 @@ LOOP_FIELDS = ("data_root", "compile_ahead", "xla_options", "pretrain_seconds", 
 def program_config(cfg):
     """cfg with everything the step programs do not read reset to its default (the name, the seed, which only
     reaches them through the state's key, the eval section, the trainer-loop fields), so that equal program
-    configs mean equal programs."""
+    configs mean equal programs. The renderer's slot limits are resolved first (`train_data.env_config`): the
+    dataset they come from is named by the fields reset here."""
+    cfg = dataclasses.replace(cfg, env=env_config(cfg))
     tdef = type(cfg.train)()
     train = dataclasses.replace(cfg.train, **{f: getattr(tdef, f) for f in LOOP_FIELDS})
     return dataclasses.replace(cfg, name="", seed=0, train=train, eval=type(cfg.eval)())
