@@ -194,6 +194,13 @@ def _row_legend(cfg, policy: str, mode: str) -> str:
             }.get(policy, policy)
 
 
+def eval_mode(cfg) -> str:
+    """'discrete' or 'continuous': how the end-of-run evaluation runs the trained family (`eval_data.is_discrete`;
+    env.mode is the fine-tuning's mode and does not change it)."""
+    from .eval_data import canonical_family, is_discrete
+    return "discrete" if is_discrete(cfg, canonical_family(cfg.train.family)) else "continuous"
+
+
 def table_legend(cfg, policies, modes, iterations: dict | None = None, platform: str | None = None) -> str:
     """The lines under the end-of-run table saying what the run was and what its rows are. iterations: the
     iterations each phase ran ({'pretrain': n, 'finetune': n}; default the config's); platform: the device kind
@@ -205,7 +212,8 @@ def table_legend(cfg, policies, modes, iterations: dict | None = None, platform:
     kind = "A short CPU run" if platform == "cpu" else f"A {platform.upper()} run"
     lines = [f"**What this is.** {kind} of the `{cfg.name}` preset: {P} pretraining iterations at batch "
              f"{cfg.train.pretrain_batch}, {F} fine-tuning iterations at batch {cfg.train.finetune_batch}, "
-             f"evaluated on {cfg.train.family} {cfg.eval.split} (env.mode={cfg.env.mode})"
+             f"fine-tuned in {cfg.env.mode} mode, evaluated on {cfg.train.family} {cfg.eval.split} in "
+             f"{eval_mode(cfg)} mode (env.physics={cfg.env.physics})"
              + (", far from the paper's training." if platform == "cpu" else ".") + " Rows:"]
     for p in policies:
         for m in (modes if p == "model" else ("true",)):

@@ -195,6 +195,9 @@ def test_trainer_table_has_the_shuffled_row_and_says_what_the_rows_are(monkeypat
                       tmp_path, log=lambda s: None, prepared=prep)
     assert "shuffled" not in one and "Expert" not in one and "- *P3Nav*: the trained model" in one
     assert "A GPU run" in T.table_legend(CFG, ("model",), ("true",), platform="gpu")
+    # the evaluation's mode is its own (CE families: continuous), not the fine-tuning's env.mode
+    legend = T.table_legend(apply_overrides(CFG, ["env.mode=discrete"]), ("model",), ("true",))
+    assert "fine-tuned in discrete mode" in legend and "in continuous mode" in legend
     for bad in ("shuffled", "true,true", "true,mixed"):
         with pytest.raises(ConfigError, match="eval.train_instructions"):
             T._eval_instructions(apply_overrides(CFG, [f"eval.train_instructions={bad}"]))
