@@ -17,6 +17,31 @@ Teacher and student rollouts are the two halves of one batch of 2B (the same B e
 teacher_weight * mean CE(teacher rows) + student_weight * mean CE(student rows) (DUET's train loop runs the
 teacher rollout with ml_weight 0.2 and the sampled one with 1, and back-propagates their sum).
 The expert is `envs_mjx.expert.expert_node`; the execution rules are `envs_mjx.agent_env`'s, the evaluation's.
+
+Slot refilling (train.finetune_refills = R). Each of the B rows is a *slot* with a queue of Q = 1 + R episodes
+(the inputs hold P = B * Q pooled episodes, slot-major: row i * Q + j is slot i's j-th). All P episodes are reset,
+and their instructions encoded, once before the scan. A slot runs its current episode while it is *active*: not
+done and fewer than train.finetune_max_steps planning steps into it (a per-slot step counter, so each episode is
+still cut at its own budget). When the episode ends at a step (STOP, env.max_episode_steps, or the budget) and the
+slot has a queued episode left, the slot is reset in place at the end of that step by `jnp.where` row selects:
+the next pooled env state, a fresh `model.init_agent_state` row, the next instruction's features and navigation
+graph, the same teacher flag. No data-dependent Python control flow and no while_loop: every select is computed
+every step (a GPU while_loop would sync with the host each iteration).
+
+The scan length T is train.finetune_scan_steps, 0 meaning train.finetune_max_steps whatever R is: the rollout's
+work per iteration stays today's and refilling fills its idle slot-steps. A scan of finetune_max_steps * (1 + R)
+would not: each slot would run its queue back to back and then idle, the same busy fraction as R = 0 (every
+episode's length has the same distribution wherever it sits in the queue). The price is that episodes started
+late are cut by the scan's end before their own budget; they count as the R = 0 rollout's unfinished episodes do
+(their counted steps in the loss, their success and NE at the scan's end). A refill at the scan's last step never
+runs and is not scored. Slot-steps after a slot's queue is exhausted are inactive and leave the env state as it was.
+
+Keys: the scan's per-step keys and queue position 0's reset keys are the R = 0 rollout's (`split(key)`, then
+`split(k_reset, B)`), and queue position j >= 1 of slot i resets with fold_in(split(k_reset, B)[i], j): a function
+of (slot, position) alone, not of the step the refill happens at, nor of B (with jax_threefry_partitionable, the
+default, split(k, n)[i] does not depend on n).
+
+R = 0 builds no refill selects (there is never a queued episode), so the program is the one-episode rollout's.
 """
 from __future__ import annotations
 
@@ -32,7 +57,7 @@ from p3nav_jax import model as model_lib
 from p3nav_jax.layers import cast_kernels
 from .train_waypoints import external_source
 
-__all__ = ["node_ce", "RolloutOut", "finetune_rollout"]
+__all__ = ["node_ce", "RolloutOut", "finetune_rollout", "scan_steps", "pool_reset_keys"]
 
 
 def node_ce(s_final: jax.Array, label: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -46,28 +71,70 @@ def node_ce(s_final: jax.Array, label: jax.Array) -> tuple[jax.Array, jax.Array]
 
 
 class RolloutOut(NamedTuple):
+    """Per step t and slot b (T, B); per pooled episode (P,) = (B * (1 + R),), slot-major (module docstring)."""
     ce: jax.Array             # (T, B) per-step CE (0 where not counted)
     counted: jax.Array        # (T, B) bool: the episode was running and the expert's label was choosable
-    active: jax.Array         # (T, B) bool: the episode was running at the step's start
+    active: jax.Array         # (T, B) bool: the slot's episode was running at the step's start
     label: jax.Array          # (T, B) expert node
     node: jax.Array           # (T, B) executed node
     choices: jax.Array        # (T, B) int: actions the planner could choose (STOP included)
-    final_geodesic: jax.Array  # (B,) geodesic distance to the goal at the end
-    stopped: jax.Array        # (B,) the agent chose STOP
-    low_level_steps: jax.Array  # (B,) environment actions taken
+    final_geodesic: jax.Array  # (P,) geodesic distance to the goal at the episode's end or the scan's (NaN: unscored)
+    stopped: jax.Array        # (P,) the episode's env state was done (STOP or env.max_episode_steps)
+    low_level_steps: jax.Array  # (P,) environment actions taken
+    queue: jax.Array          # (T, B) int: queue position j of the slot's episode at the step's start
+    scored: jax.Array         # (P,) bool: the episode ran at least one planning step (its finals count)
+    finished: jax.Array       # (P,) bool: it ended within the scan (STOP, env.max_episode_steps, or its budget)
+
+
+def scan_steps(tcfg) -> int:
+    """Planning steps T of the fine-tuning scan: train.finetune_scan_steps, 0 = train.finetune_max_steps."""
+    return tcfg.finetune_scan_steps or tcfg.finetune_max_steps
+
+
+def pool_reset_keys(k_reset: jax.Array, b: int, queue: int) -> jax.Array:
+    """(B * queue,) reset keys, slot-major: position 0 of slot i split(k_reset, B)[i] (the one-episode rollout's),
+    position j >= 1 fold_in of it with j (independent of B and of when the refill happens)."""
+    first = jax.random.split(k_reset, b)
+    if queue == 1:
+        return first
+    later = jax.vmap(lambda k: jax.vmap(lambda j: jax.random.fold_in(k, j))(jnp.arange(1, queue)))(first)
+    return jnp.concatenate([first[:, None], later], 1).reshape((b * queue,) + first.shape[1:])
+
+
+def _slots(pool, b: int, queue: int):
+    """Pooled pytree (B * queue, ...) slot-major -> (B, queue, ...)."""
+    return jax.tree_util.tree_map(lambda a: a.reshape((b, queue) + a.shape[1:]), pool)
+
+
+def _pick(slots, j: jax.Array):
+    """Row i of slots (B, Q, ...) at queue position j[i] (B,) -> (B, ...); a static slice when Q = 1."""
+    if jax.tree_util.tree_leaves(slots)[0].shape[1] == 1:
+        return jax.tree_util.tree_map(lambda a: a[:, 0], slots)
+    return jax.vmap(lambda row, k: jax.tree_util.tree_map(lambda a: a[k], row))(slots, j)
+
+
+def _record(table: jax.Array, j: jax.Array, on: jax.Array, value: jax.Array) -> jax.Array:
+    """table (B, Q) with column j[i] of row i set to value[i] where on[i]."""
+    col = (jnp.arange(table.shape[1])[None] == j[:, None]) & on[:, None]
+    return jnp.where(col, value[:, None], table)
 
 
 def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, tokens, tok_mask, teacher, key, *,
                      env: NavEnv, cfg, tables=None, house=None, adjacency=None) -> RolloutOut:
-    """B rollouts of up to cfg.train.finetune_max_steps planning steps (module docstring).
+    """B slots of 1 + R queued episodes over T = scan_steps(cfg.train) planning steps, each episode cut at
+    cfg.train.finetune_max_steps (module docstring).
 
     planner_params: params['planner'] (the only differentiated input); frozen_params: the rest of `model.init`'s
-    tree (its 'planner' entry is ignored); episode: batched EpisodeArrays (B, ...); tokens, tok_mask (B, L);
-    teacher (B,) bool, True: execute the expert's label, False: sample from s_final; tables (target tables) and
-    house (B,) rows: read for model.external_waypoints and, with adjacency (B, V, V), by discrete mode (the
-    navigation graph: tables.vp_xy / vp_mask of each house)."""
+    tree (its 'planner' entry is ignored); episode: batched EpisodeArrays (P, ...), P = B * (1 + R) slot-major;
+    tokens, tok_mask (P, L); teacher (B,) bool per slot, True: execute the expert's label, False: sample from
+    s_final; tables (target tables) and house (P,) rows: read for model.external_waypoints and, with adjacency
+    (P, V, V), by discrete mode (the navigation graph: tables.vp_xy / vp_mask of each house)."""
     mcfg, tcfg = cfg.model, cfg.train
-    b = tokens.shape[0]
+    b, q_n = teacher.shape[0], 1 + tcfg.finetune_refills
+    if tokens.shape[0] != b * q_n:
+        raise ValueError(f"finetune_rollout: {tokens.shape[0]} pooled episodes for {b} slots of "
+                         f"1 + train.finetune_refills = {q_n}, expected {b * q_n}")
+    max_steps = tcfg.finetune_max_steps
     k_reset, k_loop = jax.random.split(key)
     # the matmul kernels in model.compute_dtype once, not per step (model's functions then cast nothing)
     planner_params = cast_kernels(planner_params, mcfg.compute_dtype)
@@ -76,14 +143,17 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     # Frozen modules (text encoder, Model I) run in evaluation mode (no dropout) and carry no gradient (the gradient
     # is taken with respect to planner_params alone); the planner, the only module that learns, runs in training
     # mode (its dropout on). The instruction's projection T' is the planner's, so it learns.
-    text = model_lib.encode_instruction(params, tokens, tok_mask, mcfg)
-    state = jax.vmap(env.reset)(jax.random.split(k_reset, b), episode)
-    agent = model_lib.init_agent_state(mcfg, b)
-    nav = None
+    texts = _slots(model_lib.encode_instruction(params, tokens, tok_mask, mcfg), b, q_n)
+    # every pooled episode reset once here: a refill is then a row select, not an MJX reset inside the scan
+    starts = _slots(jax.vmap(env.reset)(pool_reset_keys(k_reset, b, q_n), episode), b, q_n)
+    pools = _slots((episode, house), b, q_n)
+    fresh = model_lib.init_agent_state(mcfg, b)
+    navs = None
     if env.cfg.mode == "discrete":
         if tables is None or house is None or adjacency is None:
             raise ValueError("discrete mode: finetune_rollout needs tables, house and adjacency")
-        nav = agent_env.NavGraph(viewpoints=tables.vp_xy[house], vp_mask=tables.vp_mask[house], adjacency=adjacency)
+        navs = _slots(agent_env.NavGraph(viewpoints=tables.vp_xy[house], vp_mask=tables.vp_mask[house],
+                                         adjacency=adjacency), b, q_n)
 
     def plan_step(pp, agent, feats, pose, text, k):
         return model_lib.plan({**frozen_params, "planner": pp}, agent, feats, pose, text, mcfg, key=k, train=True,
@@ -92,15 +162,21 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     if tcfg.remat:
         plan_step = jax.checkpoint(plan_step)
 
+    def finals(state):
+        return jax.vmap(env.geodesic_to_goal)(state), state.done, state.step_count
+
     def body(carry, k):
-        state, agent = carry
+        state, agent, q, t_ep, rec = carry
         k_pl, k_act = jax.random.split(k)
-        active = ~state.done
-        obs = agent_env.observation(env, state, cfg, tables, house, nav=nav, external=external_source(params, cfg))
+        text, nav = _pick(texts, q), (None if navs is None else _pick(navs, q))
+        ep, house_q = _pick(pools, q)
+        active = ~state.done & (t_ep < max_steps)
+        obs = agent_env.observation(env, state, cfg, tables, house_q, nav=nav,
+                                    external=external_source(params, cfg))
         feats = jax.lax.stop_gradient(model_lib.perceive(params, obs, mcfg))
         agent, out = plan_step(planner_params, agent, feats, obs.pose, text, k_pl)
         s_final = out.scores.s_final
-        label = expert_node(agent.graph, out.scores.allowed, episode, obs.pose[:, :2], tcfg.expert_stop_radius,
+        label = expert_node(agent.graph, out.scores.allowed, ep, obs.pose[:, :2], tcfg.expert_stop_radius,
                             env.cfg.success_distance)
         sampled = jax.random.categorical(k_act, jax.lax.stop_gradient(s_final), axis=-1).astype(jnp.int32)
         node = jnp.where(teacher, label, sampled)
@@ -109,11 +185,39 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
         choices = out.scores.allowed.sum(-1).astype(jnp.int32)
         agent, out = model_lib.act(agent, out, node)
         hops, hop_mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, tcfg.max_hops)
-        state = agent_env.execute(env, state, hops, hop_mask, out.stop, nav)
-        return (state, agent), (jnp.where(counted, ce, 0.0), counted, active, label, node, choices)
+        # a slot past its episode's budget (queue exhausted, not done) must not walk on: its finals are read at the
+        # scan's end. Done rows are left to execute, which leaves them as they are (the R = 0 rollout's program)
+        hold = ~active & ~state.done
+        state = agent_env.select_rows(hold, state, agent_env.execute(env, state, hops, hop_mask, out.stop, nav))
+        t_ep = t_ep + active.astype(jnp.int32)
+        ends = active & (state.done | (t_ep >= max_steps))
+        scored, finished, geo, stopped, low = rec
+        scored, finished = _record(scored, q, active, active), _record(finished, q, ends, ends)
+        if q_n > 1:     # R = 0: never a queued episode, so no selects are built
+            refill = ends & (q + 1 < q_n)
+            g, d, n = finals(state)                  # the outgoing episode's, before its slot is reset
+            geo, stopped, low = (_record(geo, q, refill, g), _record(stopped, q, refill, d),
+                                 _record(low, q, refill, n))
+            q = q + refill.astype(jnp.int32)
+            state = agent_env.select_rows(refill, _pick(starts, q), state)
+            agent = agent_env.select_rows(refill, fresh, agent)
+            t_ep = jnp.where(refill, 0, t_ep)
+        rec = (scored, finished, geo, stopped, low)
+        return (state, agent, q, t_ep, rec), (jnp.where(counted, ce, 0.0), counted, active, label, node, choices,
+                                              carry[2])
 
-    keys = jax.random.split(k_loop, tcfg.finetune_max_steps)
-    (state, agent), (ce, counted, active, label, node, choices) = jax.lax.scan(body, (state, agent), keys)
-    final = jax.vmap(env.geodesic_to_goal)(state)
+    no = jnp.zeros((b, q_n), bool)
+    rec = (no, no, jnp.full((b, q_n), jnp.nan, jnp.float32), no, jnp.zeros((b, q_n), jnp.int32))
+    zero = jnp.zeros((b,), jnp.int32)
+    keys = jax.random.split(k_loop, scan_steps(tcfg))
+    carry = (_pick(starts, zero), fresh, zero, zero, rec)
+    (state, _, q, _, rec), (ce, counted, active, label, node, choices, queue) = jax.lax.scan(body, carry, keys)
+    scored, finished, geo, stopped, low = rec
+    # each slot's current episode: its finals at the scan's end (R = 0: every episode's, as before refilling)
+    g, d, n = finals(state)
+    on = jnp.take_along_axis(scored, q[:, None], 1)[:, 0]
+    geo, stopped, low = _record(geo, q, on, g), _record(stopped, q, on, d), _record(low, q, on, n)
+    flat = lambda a: a.reshape(b * q_n)
     return RolloutOut(ce=ce, counted=counted, active=active, label=label, node=node, choices=choices,
-                      final_geodesic=final, stopped=state.done, low_level_steps=state.step_count)
+                      final_geodesic=flat(geo), stopped=flat(stopped), low_level_steps=flat(low), queue=queue,
+                      scored=flat(scored), finished=flat(finished))

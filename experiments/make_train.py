@@ -450,11 +450,24 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
     if tw < 0 or sw < 0 or tw + sw <= 0:
         raise ValueError(f"train.teacher_weight / student_weight must be >= 0 with a positive sum, got {tw}, {sw}")
 
+    queue = 1 + tcfg.finetune_refills       # episodes per rollout slot (finetune_rollout's module docstring)
+
     def finetune_loss(planner_params, frozen, episode, tokens, tok_mask, house, adjacency, tables, key):
-        b = tokens.shape[0]
+        """Inputs: B * queue pooled episodes, slot-major (row i * queue + j: slot i's j-th). Each group (teacher,
+        student) rolls out the same B slots, so a slot's queue sits beside it in the 2B-slot pool (and on its
+        device when the batch is sharded). ce_*: mean CE over the group's counted steps (all its episodes); sr_ and
+        ne_ over the last group's scored episodes (those that ran a step); episodes_done: episodes that ended
+        within the scan, both groups."""
+        b = tokens.shape[0] // queue
         groups = [g for g, wgt in (("teacher", tw), ("student", sw)) if wgt > 0]
         rep = len(groups)
-        cat = lambda x: jnp.concatenate([x] * rep, 0) if rep > 1 else x
+
+        def cat(x):      # (B * queue, ...) -> (rep * B * queue, ...), the copies stacked along the slot axis
+            if rep == 1:
+                return x
+            x = x.reshape((b, queue) + x.shape[1:])
+            return jnp.concatenate([x] * rep, 0).reshape((rep * b * queue,) + x.shape[2:])
+
         ep2 = jax.tree_util.tree_map(cat, episode)
         teacher = jnp.concatenate([jnp.full((b,), g == "teacher") for g in groups])
         ep2, tok2, mask2, house2, adj2, teacher = parallel.shard_batch(
@@ -466,10 +479,14 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             rows = slice(i * b, (i + 1) * b)
             terms[f"ce_{g}"] = out.ce[:, rows].sum() / jnp.maximum(out.counted[:, rows].sum(), 1)
         terms["total"] = sum((tw if g == "teacher" else sw) * terms[f"ce_{g}"] for g in groups)
-        succ = (out.final_geodesic <= env.cfg.success_distance) & out.stopped
-        metrics = {**terms, "sr_" + groups[-1]: succ[(rep - 1) * b:].mean(),
-                   "ne_" + groups[-1]: out.final_geodesic[(rep - 1) * b:].mean(),
+        last = slice((rep - 1) * b * queue, None)           # the last group's pooled episodes
+        scored = out.scored[last]
+        n_scored = jnp.maximum(scored.sum(), 1)
+        succ = (out.final_geodesic[last] <= env.cfg.success_distance) & out.stopped[last] & scored
+        metrics = {**terms, "sr_" + groups[-1]: succ.sum() / n_scored,
+                   "ne_" + groups[-1]: jnp.where(scored, out.final_geodesic[last], 0.0).sum() / n_scored,
                    "agent_steps": out.active.sum().astype(jnp.float32),
+                   "episodes_done": out.finished.sum().astype(jnp.float32),
                    # STOP the only choice: such steps are counted with a CE of exactly 0, so a 0 loss with
                    # this near 1 means the waypoints, not the planner, left nothing to learn
                    "single_choice": ((out.choices <= 1) & out.counted).sum() / jnp.maximum(out.counted.sum(), 1),
@@ -478,7 +495,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
 
     def finetune_step(state, data: TrainData, it, poison):
         key, k_batch, k_loss = jax.random.split(state["key"], 3)
-        idx = sample_indices(k_batch, data.ep_house.shape[0], tcfg.finetune_batch)
+        idx = sample_indices(k_batch, data.ep_house.shape[0], tcfg.finetune_batch * queue)
         episode, extras = episode_batch(data, idx)
         params = state["params"]
         frozen = {k: v for k, v in params.items() if k != "planner"}

@@ -65,7 +65,7 @@ RESUME_COMPARE = ("seed", "model", "optim", "env", "data", "train.family", "trai
                   "train.max_text_len", "train.max_hops", "train.expert_stop_radius")
 _SHOW = {"pretrain": ("total", "intermediate", "aux"), "finetune": ("total", "ce_teacher", "ce_student")}
 _NOT_LOSSES = {"finite", "task", "lr", "grad_norm", "agent_steps", "low_level_steps"}
-_METRICS = ("sr_", "ne_", "single_choice")   # fine-tuning rollout statistics, logged as metric/..., not losses
+_METRICS = ("sr_", "ne_", "single_choice", "episodes_done")   # fine-tuning rollout statistics, logged as metric/..., not losses
 _PANELS = [("pretraining: total, intermediate, auxiliary task", "pretrain",
             ["loss/total", "loss/intermediate", "loss/aux"]),
            ("pretraining: intermediate losses", "pretrain",

@@ -45,6 +45,7 @@ RULES: dict[str, _Rule] = {
     # training
     "train.pretrain_batch": _at_least(1), "train.finetune_batch": _at_least(1),
     "train.pretrain_max_steps": _at_least(1), "train.finetune_max_steps": _at_least(1),
+    "train.finetune_refills": _at_least(0), "train.finetune_scan_steps": _at_least(0),
     "train.finetune_lr": _positive(), "train.max_hops": _at_least(1), "train.log_every": _at_least(1),
     "train.ckpt_every": _at_least(1), "train.keep_checkpoints": _at_least(1), "train.debug_nan_iter": _at_least(-1),
     "train.task_mlm": _at_least(0.0), "train.task_sap": _at_least(0.0), "train.task_og": _at_least(0.0),

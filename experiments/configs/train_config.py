@@ -51,7 +51,13 @@ class TrainConfig:
     finetune_batch: int = 8
     finetune_lr: float = 1e-5
     finetune_warmup: int = 0
-    finetune_max_steps: int = 15         # planning steps T of a rollout (ETPNav: 15 for R2R, 25 for RxR)
+    finetune_max_steps: int = 15         # planning steps of an episode (ETPNav: 15 for R2R, 25 for RxR)
+    # Slot refilling (experiments.finetune_rollout): each of the rollout's slots has 1 + finetune_refills episodes
+    # queued per iteration; a slot whose episode ends (STOP, env.max_episode_steps or finetune_max_steps planning
+    # steps) is reset in place to its next one, so the scan's steps stay busy. 0: one episode per slot (no refill).
+    finetune_refills: int = 0
+    finetune_scan_steps: int = 0         # planning steps of the rollout's scan, all episodes of a slot together
+                                         # (0: finetune_max_steps, the one-episode rollout's length)
     teacher_weight: float = 0.2          # BEVBert / DUET DAgger: teacher-forced rollout loss weight
     student_weight: float = 1.0          # sampled rollout with online expert labels
     expert_stop_radius: float = 1.5      # the expert says STOP within this geodesic distance of the goal
