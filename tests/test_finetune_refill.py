@@ -1,0 +1,147 @@
+"""Slot refilling of the fine-tuning rollout (`experiments.finetune_rollout`, train.finetune_refills).
+
+1. Exactness: under teacher forcing (the executed node is the expert's label, no sampling; tiny's dropout is 0, so
+   the planner's key changes nothing), a refill rollout (B = 2 slots of 1 + R = 3 episodes, a scan long enough for
+   every episode to end) gives each pooled episode the CE, label and node sequence, final geodesic, STOP flag and
+   action count of the rollout of all 6 episodes side by side without refilling (R = 0, one episode per slot).
+2. R = 0 gives the RolloutOut of the function before refilling (its source read from git at BEFORE_REFILL,
+   compiled in this process on the same inputs): bit-for-bit.
+3. A negative train.finetune_refills stops in `get_config` with one line naming the key.
+4. Busy-ness: with R = 2 the fraction of active slot-steps over the same scan length is higher than with R = 0 on
+   the same first episodes (sampled rollouts of the untrained policy, which stop early).
+
+Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run)
+and finetune_max_steps 2 keep each of the five rollout programs small (forward only, XLA's cheap code generation).
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+BEFORE_REFILL = "1d7c0e1"        # main's last commit before slot refilling
+MAX_STEPS, REFILLS = 2, 2
+# Test 1 compares the same per-row functions over batches of 2 and 6 rows: XLA may tile and fuse them
+# differently, so float32 rounding (2^-24 relative per operation, over the planner's few dozen layers) may differ
+# by ~1e-6 relative; 1e-4 leaves room and is far below what a wrong row, instruction or stale graph memory does
+# to a CE (order 0.1 to 1). Labels, nodes and STOP flags are compared exactly.
+RTOL, ATOL = 1e-4, 1e-5
+
+
+def _cfg(*extra):
+    from experiments.configs import get_config
+    return get_config("tiny", ["env.mode=discrete", f"train.finetune_max_steps={MAX_STEPS}",
+                               f"train.data_root={ROOT / 'data'}", *extra])
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_params):
+    from experiments import build_dataset as bd
+    from experiments.train_data import episode_batch, load_train_data
+    from envs_mjx.env import make_env
+    cfg = _cfg()
+    bd.build(cfg, out_root=cfg.train.data_root, progress=False)
+    data = jax.tree_util.tree_map(jnp.asarray, load_train_data(cfg))
+    n = 2 * (1 + REFILLS)
+    assert data.ep_house.shape[0] >= n
+    idx = jax.random.choice(jax.random.key(5), data.ep_house.shape[0], (n,), replace=False).astype(jnp.int32)
+    return cfg, data, episode_batch(data, idx), make_env(cfg.env), tiny_params
+
+
+def _rollout(setup, rows, teacher, fn=None, **train):
+    """RolloutOut (host arrays) of `fn` (default finetune_rollout) over pooled episodes `rows` of the fixture's."""
+    from experiments.finetune_rollout import finetune_rollout
+    from p3nav_jax.layers import cheap_jit
+    cfg, data, (episode, extras), env, params = setup
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **train))
+    rows = jnp.asarray(rows)
+    take = lambda x: x[rows]
+    frozen = {k: v for k, v in params.items() if k != "planner"}
+    f = cheap_jit(lambda pp, fr, ep, tok, msk, tch, key, house, adj, tables: (fn or finetune_rollout)(
+        pp, fr, ep, tok, msk, tch, key, env=env, cfg=cfg, tables=tables, house=house, adjacency=adj))
+    out = f(params["planner"], frozen, jax.tree_util.tree_map(take, episode), take(extras.tokens),
+            take(extras.tok_mask), jnp.asarray(teacher), jax.random.key(7), take(extras.house),
+            take(extras.adjacency), data.tables)
+    return jax.device_get(out)
+
+
+def _episode_steps(out, slot, j):
+    """Steps where slot `slot` ran its queue position j: (ce, counted, label, node) of those steps."""
+    on = out.active[:, slot] & (out.queue[:, slot] == j)
+    return tuple(np.asarray(a[on, slot]) for a in (out.ce, out.counted, out.label, out.node))
+
+
+def test_refill_rollout_equals_each_episode_alone(setup):
+    q = 1 + REFILLS
+    pool = np.arange(2 * q)                              # slot-major: row i * q + j
+    out = _rollout(setup, pool, [True, True], finetune_refills=REFILLS, finetune_scan_steps=MAX_STEPS * q)
+    ref = _rollout(setup, pool, [True] * (2 * q))         # R = 0: every episode in a slot of its own
+    assert out.scored.all() and out.finished.all()        # the scan was long enough for every queued episode
+    assert (out.queue.max(0) == REFILLS).all()            # both slots were refilled to their last episode
+    for i in range(2):
+        for j in range(q):
+            p = i * q + j
+            got, want = _episode_steps(out, i, j), _episode_steps(ref, p, 0)
+            assert len(got[0]) == len(want[0]) >= 1, (i, j)
+            np.testing.assert_allclose(got[0], want[0], rtol=RTOL, atol=ATOL, err_msg=f"ce of episode {p}")
+            for name, a, b in zip(("counted", "label", "node"), got[1:], want[1:]):
+                np.testing.assert_array_equal(a, b, err_msg=f"{name} of episode {p}")
+    np.testing.assert_allclose(out.final_geodesic, ref.final_geodesic, rtol=RTOL, atol=ATOL)
+    np.testing.assert_array_equal(out.stopped, ref.stopped)
+    np.testing.assert_array_equal(out.low_level_steps, ref.low_level_steps)
+
+
+def _before_refill():
+    """finetune_rollout as of BEFORE_REFILL, loaded as a module of the experiments package."""
+    try:
+        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{BEFORE_REFILL}:experiments/finetune_rollout.py"],
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        pytest.skip(f"the pre-refill source is not in this checkout's git history: {e}")
+    name = "experiments._finetune_rollout_before_refill"
+    spec = importlib.util.spec_from_loader(name, loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "experiments"
+    sys.modules[name] = mod
+    exec(compile(src, f"{BEFORE_REFILL}:experiments/finetune_rollout.py", "exec"), mod.__dict__)
+    return mod.finetune_rollout
+
+
+@pytest.fixture(scope="module")
+def first_episodes(setup):
+    """The R = 0 rollout of slots (teacher, student) over the pool's first episodes of each slot."""
+    return _rollout(setup, [0, 1 + REFILLS], [True, False])
+
+
+def test_no_refills_is_the_rollout_before_refilling(setup, first_episodes):
+    old = _rollout(setup, [0, 1 + REFILLS], [True, False], fn=_before_refill())
+    for name in old._fields:
+        np.testing.assert_array_equal(getattr(first_episodes, name), getattr(old, name), err_msg=name)
+    assert first_episodes.scored.all() and first_episodes.finished.all()
+    assert (first_episodes.queue == 0).all()
+
+
+def test_negative_refills_is_a_one_line_config_error():
+    from experiments.configs import ConfigError
+    with pytest.raises(ConfigError) as e:
+        _cfg("train.finetune_refills=-1")
+    assert "train.finetune_refills" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_refills_keep_more_slot_steps_busy(setup, first_episodes):
+    q = 1 + REFILLS
+    out = _rollout(setup, np.arange(2 * q), [True, False], finetune_refills=REFILLS)
+    base, refill = first_episodes.active.mean(), out.active.mean()
+    print(f"active slot-steps: R=0 {base:.3f}, R={REFILLS} {refill:.3f}")
+    # the same first episodes, the same keys: the slots run them identically until they end
+    np.testing.assert_array_equal(out.queue[0], 0)
+    assert base < 1.0, "no episode ended early: nothing to refill (choose other episodes)"
+    assert refill > base
