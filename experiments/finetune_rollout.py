@@ -186,9 +186,11 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
         agent, out = model_lib.act(agent, out, node)
         hops, hop_mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, tcfg.max_hops)
         # a slot past its episode's budget (queue exhausted, not done) must not walk on: its finals are read at the
-        # scan's end. Done rows are left to execute, which leaves them as they are (the R = 0 rollout's program)
+        # scan's end (no hops, so a continuous walk spends no loop iterations on it, and its state row kept). Done
+        # rows are left to execute, which leaves them as they are (the R = 0 rollout's program)
         hold = ~active & ~state.done
-        state = agent_env.select_rows(hold, state, agent_env.execute(env, state, hops, hop_mask, out.stop, nav))
+        moved = agent_env.execute(env, state, hops, hop_mask & ~hold[:, None], out.stop, nav)
+        state = agent_env.select_rows(hold, state, moved)
         t_ep = t_ep + active.astype(jnp.int32)
         ends = active & (state.done | (t_ep >= max_steps))
         scored, finished, geo, stopped, low = rec

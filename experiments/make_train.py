@@ -35,7 +35,9 @@ bit-exactly), so both stages share one compiled program.
 
 Fine-tuning: `finetune_rollout.finetune_rollout` (teacher + student forcing, online expert labels); gradient with
 respect to params['planner'] only, AdamW at train.finetune_lr with the trainable mask selecting the planner, so
-the backbone, the intermediate modules, the text encoder and the pretraining heads stay bit-identical.
+the backbone, the intermediate modules, the text encoder and the pretraining heads stay bit-identical. Each
+iteration draws train.finetune_batch * (1 + train.finetune_refills) episodes: 1 + R queued per rollout slot, a
+finished episode's slot reset in place to the next (slot refilling; `finetune_rollout`'s module docstring).
 
 Safety: a step whose loss or gradient norm is not finite returns the input state unchanged (and `finite` False
 in its metrics; `adamw_update(guard=loss)`), so the trainer can stop with the last good parameters. The steps'
