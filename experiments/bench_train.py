@@ -1,6 +1,6 @@
 """Throughput of the compiled training steps: `python -m experiments.bench_train --config NAME [--iters N]
 [--phase pretrain,finetune] [--baseline] [--set key=value ...] [--json PATH] [--compile-only]
-[--xla-variants 'SPEC;SPEC'] [--programs LAYOUT:DTYPE,...] [--peak-tflops DTYPE=T,...]`.
+[--xla-variants 'SPEC;SPEC'] [--programs LAYOUT:DTYPE,...] [--peak-tflops DTYPE=T,...] [--refills R,...]`.
 
 For each phase: compile time split into tracing, lowering to StableHLO (with the module's size in lines) and XLA
 compilation, then `iters` timed iterations (after one warm-up
@@ -17,6 +17,11 @@ perception over the packed valid poses, only the planner in the scan) and model.
 program (`hlo_stats`): matmul + convolution FLOPs per iteration with loop bodies weighted by their trip counts,
 achieved TFLOP/s at the measured rate and MFU against the card's dense peak for the program's compute dtype
 (`PEAK_TFLOPS`; --peak-tflops for other cards), kernels launched per iteration, and XLA's memory figures.
+
+--refills measures the fine-tuning phase once per train.finetune_refills value in the same process, on the same
+data and initial parameters (rows `DTYPE/R<R>`; `--set train.finetune_refills=R` alone measures one value): agent
+steps/s counts active slot-steps, and the fine-tuning rows also give `active_fraction` (active slot-steps over
+all slot-steps of the scan) and `episodes_done_per_s`.
 
 --xla-variants compiles every phase once per variant, each a comma-separated list of XLA debug options passed to
 `Lowered.compile(compiler_options=...)` (e.g. 'default;xla_gpu_autotune_level=0'; 'default' or '' = none), so
@@ -113,6 +118,17 @@ def parse_peaks(spec: str) -> dict:
     return out
 
 
+def parse_refills(spec: str) -> list[int]:
+    """'0,2' -> [0, 2] (train.finetune_refills values; '' -> [], the config's)."""
+    try:
+        out = [int(p) for p in spec.split(",") if p.strip()]
+    except ValueError:
+        out = [-1]
+    if any(r < 0 for r in out):
+        raise ValueError(f"--refills: expected comma-separated integers >= 0 (train.finetune_refills), got {spec!r}")
+    return out
+
+
 def peak_tflops(device_kind: str, dtype: str, override: dict | None = None) -> float:
     """The dense peak of `device_kind` (jax Device.device_kind) for dtype; NaN for cards not in PEAK_TFLOPS."""
     if override and dtype in override:
@@ -139,16 +155,18 @@ def parse_variants(spec: str) -> list[dict]:
 def _timed(compiled, state, data, args, iters: int) -> tuple[dict, object]:
     state, m = compiled(state, data, *args)              # warm-up
     jax.block_until_ready(m)
-    steps = low = 0.0
+    steps = low = episodes = 0.0
     t0 = time.perf_counter()
     for _ in range(iters):
         state, m = compiled(state, data, *args)
         m = jax.device_get(m)
         steps += float(m.get("agent_steps", 0.0))
         low += float(m.get("low_level_steps", 0.0))
+        episodes += float(m.get("episodes_done", 0.0))
     dt = time.perf_counter() - t0
     return {"iterations": iters, "seconds": dt, "it_per_s": iters / dt, "agent_steps_per_s": steps / dt,
-            "low_level_steps_per_s": low / dt, "last_total": float(m["total"])}, state
+            "low_level_steps_per_s": low / dt, "episodes_done_per_s": episodes / dt,
+            "agent_steps_per_it": steps / max(iters, 1), "last_total": float(m["total"])}, state
 
 
 def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, variants=({},), setup_times=None,
@@ -168,7 +186,8 @@ def _bench(phase: str, jitted, state, data, args, iters: int, info: dict, varian
     stats = compiled_stats(compiled)
     out = _timed(compiled, state, data, args, iters)[0] if iters > 0 else {
         "iterations": 0, "seconds": 0.0, "it_per_s": float("nan"), "agent_steps_per_s": float("nan"),
-        "low_level_steps_per_s": float("nan"), "last_total": float("nan")}
+        "low_level_steps_per_s": float("nan"), "episodes_done_per_s": float("nan"),
+        "agent_steps_per_it": float("nan"), "last_total": float("nan")}
     return {"phase": phase, **info, **compiles[0], "compiles": compiles, **out, **stats,
             **program_rates(stats, out, dtype, peaks), "setup": dict(setup_times or {}),
             "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
@@ -191,12 +210,20 @@ def bench_pretrain(cfg, iters: int = 5, setup=None, variants=({},), peaks=None) 
 
 
 def bench_finetune(cfg, iters: int = 5, setup=None, variants=({},), peaks=None) -> dict:
-    """Fine-tuning step throughput (teacher + student rollouts of up to train.finetune_max_steps steps)."""
+    """Fine-tuning step throughput (teacher + student rollouts of up to train.finetune_max_steps steps per episode,
+    1 + train.finetune_refills episodes per slot over the scan's steps)."""
+    from .finetune_rollout import scan_steps
     su = setup or _setup(cfg)
     state = su.fns.finetune_init(su.state["params"], su.state["key"])
-    return _bench("finetune", su.steps[1], state, su.data, (np.int32(0), _NO_POISON), iters,
-                  {"batch": cfg.train.finetune_batch, "max_steps": cfg.train.finetune_max_steps,
-                   "program": cfg.model.compute_dtype}, variants, su.times, cfg.model.compute_dtype, peaks)
+    t, r = cfg.train, cfg.train.finetune_refills
+    slots = t.finetune_batch * ((t.teacher_weight > 0) + (t.student_weight > 0))
+    out = _bench("finetune", su.steps[1], state, su.data, (np.int32(0), _NO_POISON), iters,
+                 {"batch": t.finetune_batch, "max_steps": t.finetune_max_steps, "refills": r,
+                  "scan_steps": scan_steps(t), "slots": slots,
+                  "program": cfg.model.compute_dtype + (f"/R{r}" if r else "")}, variants, su.times,
+                 cfg.model.compute_dtype, peaks)
+    out["active_fraction"] = out["agent_steps_per_it"] / (slots * scan_steps(t)) if iters > 0 else float("nan")
+    return out
 
 
 def format_table(results: list[dict]) -> str:
@@ -241,11 +268,15 @@ def main(argv=None) -> int:
                          f"pretrain_layout : model.compute_dtype; default {PROGRAMS})")
     ap.add_argument("--peak-tflops", default="", help="DTYPE=TFLOPS,... dense peaks for the MFU column (default: "
                                                       "the card's entry in PEAK_TFLOPS, else no MFU)")
+    ap.add_argument("--refills", default="",
+                    help="comma-separated train.finetune_refills values to measure fine-tuning with, side by side "
+                         "(default: the config's)")
     args = ap.parse_args(argv)
     try:
         variants = parse_variants(args.xla_variants)
         programs = parse_programs(args.programs)
         peaks = parse_peaks(args.peak_tflops)
+        refills = parse_refills(args.refills)
     except ValueError as e:
         ap.error(str(e))
     phases = ["pretrain", "finetune"] if args.phase == "both" else args.phase.split(",")
@@ -267,14 +298,16 @@ def main(argv=None) -> int:
                 if phase == "finetune" and dtype in seen:       # fine-tuning has no layout: once per dtype
                     continue
                 seen.add(dtype)
-                pc = dataclasses.replace(c, model=dataclasses.replace(c.model, compute_dtype=dtype),
-                                         train=dataclasses.replace(c.train, pretrain_layout=layout))
-                results.append(fn(pc, 0 if args.compile_only else args.iters, with_program(setup, pc), variants,
-                                  peaks))
-                print(json.dumps(results[-1]), flush=True)
-                if args.json:   # after every row: a run stopped at a time limit keeps what it measured
-                    with open(args.json, "w") as f:
-                        json.dump(results, f, indent=1)
+                for r in (refills or [c.train.finetune_refills]) if phase == "finetune" else [None]:
+                    train = dict(pretrain_layout=layout, **({} if r is None else {"finetune_refills": r}))
+                    pc = dataclasses.replace(c, model=dataclasses.replace(c.model, compute_dtype=dtype),
+                                             train=dataclasses.replace(c.train, **train))
+                    results.append(fn(pc, 0 if args.compile_only else args.iters, with_program(setup, pc),
+                                      variants, peaks))
+                    print(json.dumps(results[-1]), flush=True)
+                    if args.json:   # after every row: a run stopped at a time limit keeps what it measured
+                        with open(args.json, "w") as f:
+                            json.dump(results, f, indent=1)
     print(format_table(results))
     return 0
 
