@@ -9,6 +9,7 @@
 3. A negative train.finetune_refills stops in `get_config` with one line naming the key.
 4. Busy-ness: with R = 2 the fraction of active slot-steps over the same scan length is higher than with R = 0 on
    the same first episodes (sampled rollouts of the untrained policy, which stop early).
+5. `bench_train --refills` parses its values and refuses negative ones naming the flag.
 
 Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run)
 and finetune_max_steps 2 keep each of the five rollout programs small (forward only, XLA's cheap code generation).
@@ -145,3 +146,11 @@ def test_refills_keep_more_slot_steps_busy(setup, first_episodes):
     np.testing.assert_array_equal(out.queue[0], 0)
     assert base < 1.0, "no episode ended early: nothing to refill (choose other episodes)"
     assert refill > base
+
+
+def test_bench_refills_flag():
+    from experiments.bench_train import parse_refills
+    assert parse_refills("0,2") == [0, 2] and parse_refills("") == []
+    for bad in ("-1", "two"):
+        with pytest.raises(ValueError, match="--refills"):
+            parse_refills(bad)
