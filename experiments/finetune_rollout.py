@@ -39,7 +39,13 @@ runs and is not scored. Slot-steps after a slot's queue is exhausted are inactiv
 Keys: the scan's per-step keys and queue position 0's reset keys are the R = 0 rollout's (`split(key)`, then
 `split(k_reset, B)`), and queue position j >= 1 of slot i resets with fold_in(split(k_reset, B)[i], j): a function
 of (slot, position) alone, not of the step the refill happens at, nor of B (with jax_threefry_partitionable, the
-default, split(k, n)[i] does not depend on n).
+default, split(k, n)[i] does not depend on n). The env's reset reserves its key for start-pose noise (unused so
+far). The planner's dropout and the student's sampling draw (B, ...)-shaped noise from the per-step keys, as
+without refilling.
+
+Metrics (`make_train.finetune_loss`): the loss is the mean CE over counted steps, whichever episode they belong to;
+sr_ / ne_ average over scored episodes (those that ran a step: finished ones and those the scan's end cut);
+agent_steps counts active slot-steps; episodes_done counts episodes that ended within the scan.
 
 R = 0 builds no refill selects (there is never a queued episode), so the program is the one-episode rollout's.
 """
@@ -162,11 +168,14 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     if tcfg.remat:
         plan_step = jax.checkpoint(plan_step)
 
-    def finals(state):
-        return jax.vmap(env.geodesic_to_goal)(state), state.done, state.step_count
+    def record_finals(tabs, q, on, state):
+        """(geodesic, stopped, low-level steps) tabs (B, Q): state's values into column q where on (B,)."""
+        now = (jax.vmap(env.geodesic_to_goal)(state), state.done, state.step_count)
+        return tuple(_record(t, q, on, v) for t, v in zip(tabs, now))
 
     def body(carry, k):
         state, agent, q, t_ep, rec = carry
+        queue = q                                    # the slot's queue position at the step's start
         k_pl, k_act = jax.random.split(k)
         text, nav = _pick(texts, q), (None if navs is None else _pick(navs, q))
         ep, house_q = _pick(pools, q)
@@ -193,20 +202,18 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
         state = agent_env.select_rows(hold, state, moved)
         t_ep = t_ep + active.astype(jnp.int32)
         ends = active & (state.done | (t_ep >= max_steps))
-        scored, finished, geo, stopped, low = rec
+        scored, finished, *fin = rec
         scored, finished = _record(scored, q, active, active), _record(finished, q, ends, ends)
         if q_n > 1:     # R = 0: never a queued episode, so no selects are built
             refill = ends & (q + 1 < q_n)
-            g, d, n = finals(state)                  # the outgoing episode's, before its slot is reset
-            geo, stopped, low = (_record(geo, q, refill, g), _record(stopped, q, refill, d),
-                                 _record(low, q, refill, n))
+            fin = record_finals(fin, q, refill, state)  # the outgoing episode's, before its slot is reset
             q = q + refill.astype(jnp.int32)
             state = agent_env.select_rows(refill, _pick(starts, q), state)
             agent = agent_env.select_rows(refill, fresh, agent)
             t_ep = jnp.where(refill, 0, t_ep)
-        rec = (scored, finished, geo, stopped, low)
+        rec = (scored, finished, *fin)
         return (state, agent, q, t_ep, rec), (jnp.where(counted, ce, 0.0), counted, active, label, node, choices,
-                                              carry[2])
+                                              queue)
 
     no = jnp.zeros((b, q_n), bool)
     rec = (no, no, jnp.full((b, q_n), jnp.nan, jnp.float32), no, jnp.zeros((b, q_n), jnp.int32))
@@ -214,11 +221,9 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     keys = jax.random.split(k_loop, scan_steps(tcfg))
     carry = (_pick(starts, zero), fresh, zero, zero, rec)
     (state, _, q, _, rec), (ce, counted, active, label, node, choices, queue) = jax.lax.scan(body, carry, keys)
-    scored, finished, geo, stopped, low = rec
+    scored, finished, *fin = rec
     # each slot's current episode: its finals at the scan's end (R = 0: every episode's, as before refilling)
-    g, d, n = finals(state)
-    on = jnp.take_along_axis(scored, q[:, None], 1)[:, 0]
-    geo, stopped, low = _record(geo, q, on, g), _record(stopped, q, on, d), _record(low, q, on, n)
+    geo, stopped, low = record_finals(fin, q, jnp.take_along_axis(scored, q[:, None], 1)[:, 0], state)
     flat = lambda a: a.reshape(b * q_n)
     return RolloutOut(ce=ce, counted=counted, active=active, label=label, node=node, choices=choices,
                       final_geodesic=flat(geo), stopped=flat(stopped), low_level_steps=flat(low), queue=queue,
