@@ -183,6 +183,19 @@ def make_dataset(cfg, n: int, k: int, h: int, w: int, seed: int, max_obj: int = 
 
 
 # ------------------------------------------------------------------------------------------ evaluation
+def waypoint_hits(params, obs, tg, cfg, radius: float = 0.25) -> dict:
+    """How the decoded waypoint candidates cover the ground truth on the poses: hits (GT waypoints with a kept
+    candidate within `radius` m), gt (GT waypoints), median_distance (m, GT to its nearest kept candidate), kept
+    ((B,) candidates each pose keeps after the depth filter: what the planner could choose)."""
+    f = jax.jit(lambda p: perceive_and_predict(p, obs, cfg))(params)
+    cand, cmask = np.asarray(f.cand_pos), np.asarray(f.cand_mask)
+    gt, gmask = np.asarray(tg.wp_pos), np.asarray(tg.wp_mask)
+    d = np.linalg.norm(gt[:, :, None] - cand[:, None], axis=-1)
+    d = np.where(cmask[:, None], d, np.inf).min(-1)[gmask]
+    return dict(hits=int((d <= radius).sum()), gt=int(d.size), median_distance=float(np.median(d)),
+                kept=cmask.sum(-1))
+
+
 def report_outputs(params, obs, tg, cfg) -> None:
     """Human-readable outputs on the training poses: BEV mAP / mAR at IoU 0.5 and waypoint hits."""
     f = jax.jit(lambda p: perceive_and_predict(p, obs, cfg))(params)
@@ -191,39 +204,26 @@ def report_outputs(params, obs, tg, cfg) -> None:
                       boxes_to_bev5(tg.obj_box), tg.obj_cls, tg.obj_mask, cfg.num_object_classes, 0.5,
                       max_dets=cfg.num_object_queries)
     print(f"objects: mAP@0.5 {det['map']:.3f}  mAR@0.5 {det['mar']:.3f}")
-    cand, cmask = np.asarray(f.cand_pos), np.asarray(f.cand_mask)
-    gt, gmask = np.asarray(tg.wp_pos), np.asarray(tg.wp_mask)
-    d = np.linalg.norm(gt[:, :, None] - cand[:, None], axis=-1)
-    d = np.where(cmask[:, None], d, np.inf).min(-1)[gmask]
-    print(f"waypoints: {int((d <= 0.25).sum())} of {d.size} GT waypoints have a decoded candidate within 0.25 m "
-          f"(median distance {np.median(d):.3f} m); {int(cmask.sum())} candidates kept of {cmask.size}")
+    w = waypoint_hits(params, obs, tg, cfg)
+    print(f"waypoints: {w['hits']} of {w['gt']} GT waypoints have a decoded candidate within 0.25 m "
+          f"(median distance {w['median_distance']:.3f} m); candidates kept per pose {w['kept'].tolist()}")
 
 
 # -------------------------------------------------------------------------------------------- training
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_config_arguments(ap)
-    ap.add_argument("--steps", type=int, default=1500)
-    ap.add_argument("--samples", type=int, default=4)
-    ap.add_argument("--lr", type=float, default=2e-3)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--log-every", type=int, default=0, help="default: steps // 15")
-    ap.add_argument("--min-drop", type=float, default=10.0)
-    args = ap.parse_args(argv)
-
-    full = get_config(args.config, args.set)
+def fit(full, steps: int, samples: int = 4, lr: float = 2e-3, seed: int = 0, log_every: int = 0, log=print):
+    """Train a fresh perception trunk (full.model) on `samples` synthetic poses for `steps` AdamW steps (warm-up,
+    cosine). Returns (first, last, params, (obs, tg)): every intermediate loss before and after (dicts of floats,
+    LOSSES and 'total'), the trained parameters and the poses."""
     cfg, r = full.model, full.env.render
-    ocfg = dataclasses.replace(full.optim, lr=args.lr, warmup_steps=min(50, args.steps // 10 + 1),
-                               total_steps=args.steps, schedule="cosine", end_lr_ratio=0.02, weight_decay=0.0)
+    ocfg = dataclasses.replace(full.optim, lr=lr, warmup_steps=min(50, steps // 10 + 1), total_steps=steps,
+                               schedule="cosine", end_lr_ratio=0.02, weight_decay=0.0)
     t0 = time.time()
-    obs, tg = make_dataset(cfg, args.samples, r.num_views, r.height, r.width, args.seed)
-    print(f"config {full.name}: {args.samples} poses of {r.num_views} x {r.height} x {r.width} RGB-D, "
-          f"{int(tg.obj_mask.sum())} objects, {int(tg.wp_mask.sum())} waypoints; rendered in {time.time() - t0:.1f}s")
-
-    params = perception_init(jax.random.PRNGKey(args.seed), cfg)
+    obs, tg = make_dataset(cfg, samples, r.num_views, r.height, r.width, seed)
+    log(f"config {full.name}: {samples} poses of {r.num_views} x {r.height} x {r.width} RGB-D, "
+        f"{int(tg.obj_mask.sum())} objects, {int(tg.wp_mask.sum())} waypoints; rendered in {time.time() - t0:.1f}s")
+    params = perception_init(jax.random.PRNGKey(seed), cfg)
     opt = optim.adamw_init(params)
-    print(f"{sum(x.size for x in jax.tree.leaves(params)):,} parameters; AdamW lr {args.lr} cosine, "
-          f"{args.steps} steps")
+    log(f"{sum(x.size for x in jax.tree.leaves(params)):,} parameters; AdamW lr {lr} cosine, {steps} steps")
 
     def losses_of(p):
         out = intermediate_losses(perceive_and_predict(p, obs, cfg), tg, cfg)
@@ -238,23 +238,38 @@ def main(argv=None) -> int:
     evaluate = jax.jit(lambda p: losses_of(p)[1])
     fmt = lambda out: "  ".join(f"{k} {float(out[k]):.4g}" for k in LOSSES + ("total",))
     first = {k: float(v) for k, v in evaluate(params).items()}
-    print(f"step     0  {fmt(first)}")
-    every = args.log_every or max(args.steps // 15, 1)
+    log(f"step     0  {fmt(first)}")
+    every = log_every or max(steps // 15, 1)
     t0 = time.time()
-    for i in range(1, args.steps + 1):
+    for i in range(1, steps + 1):
         params, opt, out, stats = step(params, opt)
-        if i % every == 0 or i == args.steps:
-            print(f"step {i:5d}  {fmt(out)}  |g| {float(stats['grad_norm']):.3g}  ({time.time() - t0:.0f}s)",
-                  flush=True)
+        if i % every == 0 or i == steps:
+            log(f"step {i:5d}  {fmt(out)}  |g| {float(stats['grad_norm']):.3g}  ({time.time() - t0:.0f}s)")
     last = {k: float(v) for k, v in evaluate(params).items()}
-    print(f"final       {fmt(last)}")
+    log(f"final       {fmt(last)}")
+    return first, last, params, (obs, tg)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_config_arguments(ap)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--samples", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-every", type=int, default=0, help="default: steps // 15")
+    ap.add_argument("--min-drop", type=float, default=10.0)
+    args = ap.parse_args(argv)
+    full = get_config(args.config, args.set)
+    first, last, params, (obs, tg) = fit(full, args.steps, args.samples, args.lr, args.seed, args.log_every,
+                                         log=lambda s: print(s, flush=True))
     ok = True
     print(f"{'loss':10s} {'initial':>10s} {'final':>10s} {'drop':>8s}")
     for k in LOSSES:
         drop = first[k] / max(last[k], 1e-12)
         ok &= drop >= args.min_drop
         print(f"{k:10s} {first[k]:10.4g} {last[k]:10.4g} {drop:7.1f}x {'ok' if drop >= args.min_drop else 'FAIL'}")
-    report_outputs(params, obs, tg, cfg)
+    report_outputs(params, obs, tg, full.model)
     print("every intermediate loss dropped by >= %gx: %s" % (args.min_drop, "yes" if ok else "NO"))
     return 0 if ok else 1
 

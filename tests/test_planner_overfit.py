@@ -1,0 +1,70 @@
+"""The planner learns: fine-tuning over-fits N_EPISODES training episodes to a high success rate on them.
+
+`tiny` from its initialisation (model.init; the frozen perception and text encoder untrained), discrete mode with
+the navigation graph's neighbours as candidates (env.candidates=graph), so the planner's choice is the only thing
+being learnt: the expert's next viewpoint is always among the candidates, and the planner has to pick it, and STOP
+at the goal, from its graph memory and the instruction. The training episodes come in groups sharing one start
+pose with different goals (data.r2r_goals_per_start): of two episodes with one start pose a planner that ignores
+the instruction succeeds on one at most, so with every episode sharing its start (checked) an SR above 50 % needs
+the instruction.
+
+Every iteration runs all N_EPISODES episodes twice (teacher and student forcing, train.finetune_batch =
+N_EPISODES); the student's sampled success rate (metric sr_student) over the last WINDOW iterations must reach
+MIN_SR. One compiled fine-tuning step (`make_train.compiled_steps`), ITERS iterations.
+
+Measured (2-core CPU shared with the suite, 2026-12-22): the 8 episodes are 4 pairs sharing a start; sr_student
+0.12 for the first 60 iterations, then 0.75-1.0 (1.0 from iteration 90 in most samples); ce_teacher 1.23 -> 0.009;
+520 s with the compile on the loaded machine.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+N_EPISODES, ITERS, WINDOW, MIN_SR = 8, 150, 10, 0.9
+OVERRIDES = ["env.mode=discrete", "env.candidates=graph", f"train.finetune_batch={N_EPISODES}",
+             "train.finetune_lr=1e-3", "train.finetune_warmup=0", f"train.finetune_iters={ITERS}",
+             f"train.data_root={ROOT / 'data'}"]
+
+
+@pytest.fixture(scope="module")
+def history():
+    from experiments import build_dataset as bd
+    from experiments.configs import get_config
+    from experiments.fault_injection import poison_array
+    from experiments.make_train import compiled_steps
+    from experiments.train_data import load_train_data
+    from p3nav_jax import model
+    cfg = get_config("tiny", OVERRIDES)
+    bd.build(cfg, out_root=cfg.train.data_root, progress=False)
+    data = load_train_data(cfg, max_episodes=N_EPISODES)
+    starts = np.round(np.asarray(data.start)[:, :2], 3)
+    shared = sum(int((starts == s).all(-1).sum() > 1) for s in starts)
+    data = jax.tree_util.tree_map(jax.numpy.asarray, data)
+    fns, _, step = compiled_steps(cfg)
+    state = fns.finetune_init(model.init(jax.random.key(0), cfg.model), jax.random.key(1))
+    poison, rows, t0 = poison_array(cfg.train, "finetune"), [], time.time()
+    for it in range(ITERS):
+        state, m = step(state, data, np.int32(it), poison)
+        rows.append({k: float(v) for k, v in jax.device_get(m).items()})
+    print(f"{N_EPISODES} episodes ({shared} share their start with another goal), {ITERS} iterations in "
+          f"{time.time() - t0:.0f} s (compile included)")
+    return rows, shared
+
+
+def test_planner_overfits_a_few_episodes(history):
+    rows, shared = history
+    sr = np.array([r["sr_student"] for r in rows])
+    ce = np.array([r["ce_teacher"] for r in rows])
+    print("sr_student every 10 iterations:", np.round(sr[::10], 2).tolist())
+    print("ce_teacher every 10 iterations:", np.round(ce[::10], 3).tolist())
+    print(f"sr_student over the last {WINDOW} iterations: {sr[-WINDOW:].mean():.3f}")
+    assert shared >= N_EPISODES // 2, f"only {shared} of {N_EPISODES} episodes share a start: pick others"
+    assert np.isfinite(ce).all()
+    assert ce[-WINDOW:].mean() < 0.5 * ce[:WINDOW].mean(), "the teacher-forced CE did not halve"
+    assert sr[-WINDOW:].mean() >= MIN_SR, f"student SR over the last {WINDOW} iterations {sr[-WINDOW:].mean():.2f}"
