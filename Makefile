@@ -2,7 +2,9 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-CONFIG ?= tiny
+# make train's preset (experiments/configs): the planner learns the navigation graph in minutes; CONFIG=tiny runs
+# the whole pipeline (pretraining, continuous-mode fine-tuning and evaluation) at a size too short to learn
+CONFIG ?= tiny-graph
 
 # JAX's persistent compilation cache: a second `make test` or `make train` reuses compiled programs.
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache

@@ -201,6 +201,12 @@ def eval_mode(cfg) -> str:
     return "discrete" if is_discrete(cfg, canonical_family(cfg.train.family)) else "continuous"
 
 
+def eval_family(cfg) -> str:
+    """The trained family's name in the end-of-run table (SynR2R for SynR2R-CE run discrete: eval_data.result_family)."""
+    from .eval_data import canonical_family, result_family
+    return result_family(cfg, canonical_family(cfg.train.family))
+
+
 def table_legend(cfg, policies, modes, iterations: dict | None = None, platform: str | None = None) -> str:
     """The lines under the end-of-run table saying what the run was and what its rows are. iterations: the
     iterations each phase ran ({'pretrain': n, 'finetune': n}; default the config's); platform: the device kind
@@ -212,7 +218,7 @@ def table_legend(cfg, policies, modes, iterations: dict | None = None, platform:
     kind = "A short CPU run" if platform == "cpu" else f"A {platform.upper()} run"
     lines = [f"**What this is.** {kind} of the `{cfg.name}` preset: {P} pretraining iterations at batch "
              f"{cfg.train.pretrain_batch}, {F} fine-tuning iterations at batch {cfg.train.finetune_batch}, "
-             f"fine-tuned in {cfg.env.mode} mode, evaluated on {cfg.train.family} {cfg.eval.split} in "
+             f"fine-tuned in {cfg.env.mode} mode, evaluated on {eval_family(cfg)} {cfg.eval.split} in "
              f"{eval_mode(cfg)} mode (env.physics={cfg.env.physics})"
              + (", far from the paper's training." if platform == "cpu" else ".") + " Rows:"]
     for p in policies:

@@ -40,6 +40,17 @@ def test_presets_load():
         get_config("tinny")
 
 
+def test_tiny_graph_is_tiny_on_the_navigation_graph():
+    """tiny-graph (make train): tiny's model, the planner trained and evaluated on the navigation graph, no
+    pretraining; its evaluation labels the family SynR2R (discrete), never SynR2R-CE."""
+    from experiments import train as T
+    tiny, g = get_config("tiny"), get_config("tiny-graph")
+    assert g.model == tiny.model and g.env.scene == tiny.env.scene and g.env.render == tiny.env.render
+    assert (g.env.mode, g.env.candidates, g.eval.discrete, g.train.pretrain_iters) == ("discrete", "graph", "all", 0)
+    assert g.data.train_houses > tiny.data.train_houses and g.train.finetune_seconds > 0
+    assert "evaluated on SynR2R val_unseen in discrete mode" in T.table_legend(g, ("model",), ("true",))
+
+
 def test_tiny_lm_is_tiny_with_the_pretrained_text_encoder():
     """tiny-lm: tiny's every field but the instruction encoder, MiniLM's (its parameter tree is the packaged
     MiniLM's, projected to d_model by the planner's text projection)."""

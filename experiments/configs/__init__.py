@@ -1,7 +1,7 @@
 """Named config presets and the top-level `Config`.
 
-`tiny` runs on 2 CPU cores (tests, CI, `make train`); `tiny-lm` is tiny with the pretrained MiniLM instruction
-encoder; `paper` is the GPU configuration. Ablations are
+`tiny` runs on 2 CPU cores (tests, CI); `tiny-graph` (`make train`) is tiny whose planner learns the navigation
+graph in a few CPU minutes; `tiny-lm` is tiny with the pretrained MiniLM instruction encoder; `paper` is the GPU configuration. Ablations are
 presets derived from `paper` by changing fields (`derive`).
 """
 from __future__ import annotations
@@ -137,3 +137,21 @@ def tiny_lm() -> Config:
     t = tiny()
     return derive(t, "tiny-lm", model=dict(text_encoder="minilm", text_hidden=384, text_layers=6, text_heads=12,
                                            text_intermediate=1536, text_max_positions=512))
+
+
+@register("tiny-graph")
+def tiny_graph() -> Config:
+    """`make train`'s preset: `tiny` whose planner alone learns to navigate the navigation graph in a few CPU
+    minutes. Discrete mode with the graph's neighbours as candidates (the R2R setting), for fine-tuning and for the
+    evaluation (eval.discrete='all': SynR2R-CE's episodes on the graph, reported as SynR2R); no pretraining (its
+    compile alone is some 3 minutes on 2 cores), so perception and the text encoder stay at their initialisation
+    and the planner reads them as fixed random features; 12 training houses (182 episodes; tiny: 3, 36) and 2 unseen
+    houses (52 episodes). Fine-tuning runs for a wall budget (train.finetune_seconds), so the iteration count
+    depends on the machine. Measured (2-core CPU shared with the suite, 2026-12-22, 149 iterations in 420 s, 697 s
+    in all): val_unseen SR 36.5 [23.1, 50.0] against random waypoints 11.5 [3.8, 21.2], but 30.8 with shuffled
+    instructions: the planner does not yet follow the instruction in unseen houses."""
+    return derive(tiny(), "tiny-graph", env=dict(mode="discrete", candidates="graph"),
+                  data=dict(train_houses=12, r2r_paths_train=8, val_unseen_houses=2, r2r_paths_unseen=16),
+                  train=dict(pretrain_iters=0, finetune_batch=8, finetune_lr=1e-3, finetune_warmup=0,
+                             finetune_iters=2000, finetune_seconds=420.0, log_every=20, ckpt_every=50),
+                  eval=dict(discrete="all", batch_size=16))
