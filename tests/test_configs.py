@@ -47,7 +47,7 @@ def test_tiny_graph_is_tiny_on_the_navigation_graph():
     tiny, g = get_config("tiny"), get_config("tiny-graph")
     assert g.model == tiny.model and g.env.scene == tiny.env.scene and g.env.render == tiny.env.render
     assert (g.env.mode, g.env.candidates, g.eval.discrete, g.train.pretrain_iters) == ("discrete", "graph", "all", 0)
-    assert g.data.train_houses > tiny.data.train_houses and g.train.finetune_seconds > 0
+    assert g.data.train_houses > tiny.data.train_houses and g.train.finetune_iters > tiny.train.finetune_iters
     assert "evaluated on SynR2R val_unseen in discrete mode" in T.table_legend(g, ("model",), ("true",))
 
 

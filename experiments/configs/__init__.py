@@ -145,13 +145,15 @@ def tiny_graph() -> Config:
     minutes. Discrete mode with the graph's neighbours as candidates (the R2R setting), for fine-tuning and for the
     evaluation (eval.discrete='all': SynR2R-CE's episodes on the graph, reported as SynR2R); no pretraining (its
     compile alone is some 3 minutes on 2 cores), so perception and the text encoder stay at their initialisation
-    and the planner reads them as fixed random features; 12 training houses (182 episodes; tiny: 3, 36) and 2 unseen
-    houses (52 episodes). Fine-tuning runs for a wall budget (train.finetune_seconds), so the iteration count
-    depends on the machine. Measured (2-core CPU shared with the suite, 2026-12-22, 149 iterations in 420 s, 697 s
-    in all): val_unseen SR 36.5 [23.1, 50.0] against random waypoints 11.5 [3.8, 21.2], but 30.8 with shuffled
-    instructions: the planner does not yet follow the instruction in unseen houses."""
+    and the planner reads them as fixed random features. 36 training houses (546 episodes; tiny: 3, 36) and 4
+    unseen houses (88 episodes); a fixed 300 iterations, so the result does not depend on the machine's speed.
+    Chosen from runs on a shared 2-core CPU (2026-12-22, SynR2R val_unseen, seed 0; experiments/results/
+    2026-12-22_cpu_tiny_graph): 12 houses over-fit (SR 36.5 after 149 iterations, 19.2 after 522, on 52 episodes);
+    36 houses gave SR 40.9 after 150 iterations and 46.6 [36.4, 56.8] after 300 (random waypoints 8.0), but 39.8
+    with shuffled instructions: the planner does not yet follow the instruction in unseen houses."""
     return derive(tiny(), "tiny-graph", env=dict(mode="discrete", candidates="graph"),
-                  data=dict(train_houses=12, r2r_paths_train=8, val_unseen_houses=2, r2r_paths_unseen=16),
+                  data=dict(train_houses=36, r2r_paths_train=8, val_unseen_houses=4, r2r_paths_unseen=16,
+                            test_unseen_houses=2),
                   train=dict(pretrain_iters=0, finetune_batch=8, finetune_lr=1e-3, finetune_warmup=0,
-                             finetune_iters=2000, finetune_seconds=420.0, log_every=20, ckpt_every=50),
+                             finetune_iters=300, log_every=20, ckpt_every=50),
                   eval=dict(discrete="all", batch_size=16))
