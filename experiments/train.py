@@ -216,10 +216,12 @@ def table_legend(cfg, policies, modes, iterations: dict | None = None, platform:
     it = iterations or {}
     P, F = it.get("pretrain", cfg.train.pretrain_iters), it.get("finetune", cfg.train.finetune_iters)
     kind = "A short CPU run" if platform == "cpu" else f"A {platform.upper()} run"
+    mode = eval_mode(cfg)
+    physics = f" (env.physics={cfg.env.physics})" if mode == "continuous" else ""    # discrete mode never walks
     lines = [f"**What this is.** {kind} of the `{cfg.name}` preset: {P} pretraining iterations at batch "
              f"{cfg.train.pretrain_batch}, {F} fine-tuning iterations at batch {cfg.train.finetune_batch}, "
-             f"fine-tuned in {cfg.env.mode} mode, evaluated on {eval_family(cfg)} {cfg.eval.split} in "
-             f"{eval_mode(cfg)} mode (env.physics={cfg.env.physics})"
+             f"fine-tuned in {cfg.env.mode} mode, evaluated on {eval_family(cfg)} {cfg.eval.split} in {mode} mode"
+             f"{physics}"
              + (", far from the paper's training." if platform == "cpu" else ".") + " Rows:"]
     for p in policies:
         for m in (modes if p == "model" else ("true",)):
