@@ -87,8 +87,8 @@ class RenderConfig:
     # Geom slots the casters test, per type (boxes, spheres, capsules, ellipsoids): the first n of each type's block;
     # () = all. Unused slots are parked and invisible, so limits that cover every house's used slots give the same
     # images for less work (paper-size houses use about half their slots; a house that needs more is refused where
-    # its arrays are made, NavEnv.episode_arrays). experiments.train_data.fit_slot_limits sets them from a dataset
-    # (`render.slots = "dataset"`, the manifest's `slot_usage`)
+    # its arrays are made, NavEnv.episode_arrays). experiments.train_data.env_config sets them from a dataset's
+    # houses (`render.slots = "dataset"`)
     slot_limits: tuple[int, ...] = ()
     slots: Literal["all", "dataset"] = "all"
 

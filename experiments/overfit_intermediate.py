@@ -183,11 +183,14 @@ def make_dataset(cfg, n: int, k: int, h: int, w: int, seed: int, max_obj: int = 
 
 
 # ------------------------------------------------------------------------------------------ evaluation
-def waypoint_hits(params, obs, tg, cfg, radius: float = 0.25) -> dict:
-    """How the decoded waypoint candidates cover the ground truth on the poses: hits (GT waypoints with a kept
-    candidate within `radius` m), gt (GT waypoints), median_distance (m, GT to its nearest kept candidate), kept
-    ((B,) candidates each pose keeps after the depth filter: what the planner could choose)."""
-    f = jax.jit(lambda p: perceive_and_predict(p, obs, cfg))(params)
+# one compiled forward per model config, shared by every report on the same poses
+predict = jax.jit(perceive_and_predict, static_argnums=2)
+
+
+def waypoint_hits(f, tg, radius: float = 0.25) -> dict:
+    """How the decoded waypoint candidates of features f (`predict`) cover the ground truth tg: hits (GT waypoints
+    with a kept candidate within `radius` m), gt (GT waypoints), median_distance (m, GT to its nearest kept
+    candidate), kept ((B,) candidates each pose keeps after the depth filter: what the planner could choose)."""
     cand, cmask = np.asarray(f.cand_pos), np.asarray(f.cand_mask)
     gt, gmask = np.asarray(tg.wp_pos), np.asarray(tg.wp_mask)
     d = np.linalg.norm(gt[:, :, None] - cand[:, None], axis=-1)
@@ -198,13 +201,13 @@ def waypoint_hits(params, obs, tg, cfg, radius: float = 0.25) -> dict:
 
 def report_outputs(params, obs, tg, cfg) -> None:
     """Human-readable outputs on the training poses: BEV mAP / mAR at IoU 0.5 and waypoint hits."""
-    f = jax.jit(lambda p: perceive_and_predict(p, obs, cfg))(params)
+    f = predict(params, obs, cfg)
     probs = jax.nn.sigmoid(f.obj_logits)
     det = bev_map_mar(boxes_to_bev5(f.obj_boxes), probs.max(-1), probs.argmax(-1), jnp.ones(probs.shape[:2], bool),
                       boxes_to_bev5(tg.obj_box), tg.obj_cls, tg.obj_mask, cfg.num_object_classes, 0.5,
                       max_dets=cfg.num_object_queries)
     print(f"objects: mAP@0.5 {det['map']:.3f}  mAR@0.5 {det['mar']:.3f}")
-    w = waypoint_hits(params, obs, tg, cfg)
+    w = waypoint_hits(f, tg)
     print(f"waypoints: {w['hits']} of {w['gt']} GT waypoints have a decoded candidate within 0.25 m "
           f"(median distance {w['median_distance']:.3f} m); candidates kept per pose {w['kept'].tolist()}")
 

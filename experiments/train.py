@@ -65,7 +65,8 @@ RESUME_COMPARE = ("seed", "model", "optim", "env", "data", "train.family", "trai
                   "train.max_text_len", "train.max_hops", "train.expert_stop_radius")
 _SHOW = {"pretrain": ("total", "intermediate", "aux"), "finetune": ("total", "ce_teacher", "ce_student")}
 _NOT_LOSSES = {"finite", "task", "lr", "grad_norm", "agent_steps", "low_level_steps"}
-_METRICS = ("sr_", "ne_", "single_choice", "episodes_done")   # fine-tuning rollout statistics, logged as metric/..., not losses
+# fine-tuning rollout statistics, logged as metric/..., not losses
+_METRICS = ("sr_", "ne_", "single_choice", "episodes_done")
 _PANELS = [("pretraining: total, intermediate, auxiliary task", "pretrain",
             ["loss/total", "loss/intermediate", "loss/aux"]),
            ("pretraining: intermediate losses", "pretrain",
@@ -202,7 +203,8 @@ def eval_mode(cfg) -> str:
 
 
 def eval_family(cfg) -> str:
-    """The trained family's name in the end-of-run table (SynR2R for SynR2R-CE run discrete: eval_data.result_family)."""
+    """The trained family's name in the end-of-run table (SynR2R for SynR2R-CE run discrete:
+    `eval_data.result_family`)."""
     from .eval_data import canonical_family, result_family
     return result_family(cfg, canonical_family(cfg.train.family))
 

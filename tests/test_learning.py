@@ -39,13 +39,13 @@ def test_every_intermediate_loss_falls(fitted):
 
 def test_trained_waypoint_head_gives_usable_candidates(fitted):
     from experiments.configs import get_config
-    from experiments.overfit_intermediate import waypoint_hits
+    from experiments.overfit_intermediate import predict, waypoint_hits
     from p3nav_jax.perception import perception_init
     import jax
     _, _, params, obs, tg = fitted
     cfg = get_config("tiny").model
-    after = waypoint_hits(params, obs, tg, cfg)
-    before = waypoint_hits(perception_init(jax.random.PRNGKey(SEED), cfg), obs, tg, cfg)
+    after = waypoint_hits(predict(params, obs, cfg), tg)
+    before = waypoint_hits(predict(perception_init(jax.random.PRNGKey(SEED), cfg), obs, cfg), tg)
     print(f"GT waypoints hit within 0.25 m: {before['hits']} of {before['gt']} at initialisation, "
           f"{after['hits']} after training; candidates kept per pose {after['kept'].tolist()}")
     assert after["hits"] >= MIN_HIT_RATE * after["gt"] > 0

@@ -1,8 +1,8 @@
 """Named config presets and the top-level `Config`.
 
 `tiny` runs on 2 CPU cores (tests, CI); `tiny-graph` (`make train`) is tiny whose planner learns the navigation
-graph in a few CPU minutes; `tiny-lm` is tiny with the pretrained MiniLM instruction encoder; `paper` is the GPU configuration. Ablations are
-presets derived from `paper` by changing fields (`derive`).
+graph in a few CPU minutes; `tiny-lm` is tiny with the pretrained MiniLM instruction encoder; `paper` is the GPU
+configuration. Ablations are presets derived from `paper` by changing fields (`derive`).
 """
 from __future__ import annotations
 
