@@ -135,6 +135,13 @@ class DataConfig:
     # 4-6 hops from most starts; a start with fewer usable goals keeps what it has (the manifest counts them).
     # 1 is the earlier sampling draw for draw.
     r2r_goals_per_start: int = 2
+    # Geodesic metres between the goals of one start (R2R and RxR; issue 40). Without a limit the two goals of a
+    # start in the tiny houses lay a median 2.2 m apart (geodesic; 72 % within 3 m in a straight line), so
+    # stopping at either succeeded for both and the instruction was not needed to fit the data. At least the
+    # success radius (env.success_distance, 3 m): stopping at one goal never succeeds for the other. 6 m (no point
+    # within 3 m of both) left only 18 of 88 tiny paths in shared-start groups (3 m: 68; 12 houses, 8 paths
+    # each). A start with no goal that far keeps the one it has. 0 is the sampling without the limit, draw for draw.
+    goal_separation: float = 3.0
     r2r_min_hops: int = 4               # 5-7 viewpoints: genuine R2R-CE reference paths have 4-7, mostly 5-7
     r2r_max_hops: int = 6
     r2r_min_geodesic: float = 5.0

@@ -281,11 +281,14 @@ def _pair_key(i: int, j: int) -> tuple[int, int]:
     return (min(i, j), max(i, j))
 
 
-def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, exclude: set) -> list[PathSample]:
+def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, exclude: set,
+                      apart=None) -> list[PathSample]:
     """Up to n paths from `candidates`, an iterable of (start, goal, path()) in random order (path() -> viewpoint
     list, or None when the candidate is not usable), in groups of k distinct goals per start that share one start
     heading (data.r2r_goals_per_start): the same start pose leads to k goals and only the instruction tells them
-    apart. Unordered start-goal pairs in `exclude` are skipped and the chosen ones added to it.
+    apart. Unordered start-goal pairs in `exclude` are skipped and the chosen ones added to it. apart(a, b) ->
+    bool (None: always True): whether goals a and b are far enough apart to share a start; a candidate whose goal
+    is not apart from every goal of its start's pending group is skipped.
 
     Greedy, one pass: a candidate joins its start's pending group (its pair held, so no other start takes it);
     a group is committed when it reaches k goals (or the paths still wanted), its heading drawn then, and its start
@@ -313,10 +316,13 @@ def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, excl
         key = _pair_key(i, j)
         if key in exclude or key in held or i in closed:
             continue
+        group = pending.get(int(i), [])
+        if apart is not None and not all(apart(p[-1], int(j)) for p in group):
+            continue
         path = make()
         if path is None:
             continue
-        group = pending.setdefault(int(i), [])
+        pending[int(i)] = group
         group.append(path)
         held.add(key)
         if len(group) >= min(k, n - len(out)):
@@ -328,6 +334,14 @@ def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, excl
             break
         commit(start, pending[start])
     return out
+
+
+def goals_apart(geodesic: np.ndarray, separation: float):
+    """apart(a, b) for `_grouped_by_start`: viewpoints a, b at least `separation` metres apart along the floor
+    (geodesic (V, V)); None where separation <= 0 (every pair)."""
+    if separation <= 0:
+        return None
+    return lambda a, b: bool(geodesic[a, b] >= separation)
 
 
 def sample_r2r(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude: set) -> list[PathSample]:
@@ -342,7 +356,8 @@ def sample_r2r(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude
     pairs = np.argwhere(ok)
     rng.shuffle(pairs)
     cands = ((int(i), int(j), lambda i=i, j=j: extract_path(ctx.nxt, int(i), int(j))) for i, j in pairs)
-    return _grouped_by_start(cands, int(getattr(cfg, "r2r_goals_per_start", 1)), n, rng, exclude)
+    return _grouped_by_start(cands, int(getattr(cfg, "r2r_goals_per_start", 1)), n, rng, exclude,
+                             goals_apart(geo, float(getattr(cfg, "goal_separation", 0.0))))
 
 
 def sample_rxr(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude: set) -> list[PathSample]:
@@ -368,7 +383,8 @@ def sample_rxr(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude
         return path if len(set(path)) == len(path) else None
 
     cands = ((int(s[q]), int(e[q]), lambda q=q: make(int(s[q]), int(mid[q]), int(e[q]))) for q in idx)
-    return _grouped_by_start(cands, int(getattr(cfg, "rxr_goals_per_start", 1)), n, rng, exclude)
+    return _grouped_by_start(cands, int(getattr(cfg, "rxr_goals_per_start", 1)), n, rng, exclude,
+                             goals_apart(g.vp_geodesic, float(getattr(cfg, "goal_separation", 0.0))))
 
 
 def _reverie_candidates(ctx: HouseContext, cfg) -> list[tuple[int, int | None, list[int], list[int]]]:

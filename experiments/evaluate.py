@@ -371,7 +371,8 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     all); record: keep the model's per-step outputs in the records (pictures); prepared: `prepare(...)` of this
     split, shared between calls; episode_ids: evaluate only these episodes; instructions 'true' (the episodes' own)
     or 'shuffled' (each replaced by the instruction of another path in the same house, `instruction_shuffle`,
-    from cfg.eval.seed; episodes whose house has no other path are left out and counted in 'dropped').
+    from cfg.eval.seed, donors' goals farther than env.success_distance from the episode's; episodes without such a
+    donor are left out and counted in 'dropped').
     -> (metrics: {metric: mean, 'sr_ci', 'spl_ci': [lo, hi], 'n', 'family', 'split', 'policy', 'instructions',
         'dropped', 'seconds'},
         records: one dict per episode: episode_id, metrics, path (T, 3) world poses, stopped, planning_steps,
@@ -396,10 +397,10 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
         raise ValueError(f"instructions = {instructions!r}: expected one of {IS.MODES}")
     dropped: list[str] = []
     if instructions == "shuffled":
-        episodes, dropped = IS.shuffle_episodes(episodes, cfg.eval.seed)
+        episodes, dropped = IS.shuffle_episodes(episodes, cfg.eval.seed, cfg.env.success_distance)
     if not episodes:
-        raise ValueError(f"{fam} {split}: no episodes" + (f" ({len(dropped)} dropped: no house with another path)"
-                                                          if dropped else ""))
+        why = f" ({len(dropped)} dropped: no other path of their house ends beyond the success radius)"
+        raise ValueError(f"{fam} {split}: no episodes" + (why if dropped else ""))
     t0 = time.time()
     bar = None
     if progress:
@@ -464,7 +465,8 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
             for f in families:
                 fam = D.canonical_family(f)
                 eps = _family_episodes(cfg, prep, fam)
-                if not eps or (mode == "shuffled" and not IS.shuffle_episodes(eps, cfg.eval.seed)[0]):
+                if not eps or (mode == "shuffled"
+                               and not IS.shuffle_episodes(eps, cfg.eval.seed, cfg.env.success_distance)[0]):
                     continue
                 m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
                                          progress=progress, prepared=prep, instructions=mode)
@@ -552,7 +554,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--build-data", action="store_true", help="build the config's dataset when it is missing")
     ap.add_argument("--max-episodes", type=int, default=None, help="first N episodes per family (0 = all)")
     ap.add_argument("--instructions", default="true", help="the model's rows: true (the episodes' own), shuffled "
-                    "(each replaced by the instruction of another path in the same house, from eval.seed; a row "
+                    "(each replaced by the instruction of another path in the same house whose goal lies beyond "
+                    "env.success_distance of the episode's, from eval.seed; a row "
                     "'P3Nav, shuffled instructions') or true,shuffled (both rows in one table)")
     ap.add_argument("--out", default=None, help="output folder (default {eval.out_dir}/NAME/eval/SPLIT)")
     return ap

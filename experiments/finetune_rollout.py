@@ -125,13 +125,14 @@ def _record(table: jax.Array, j: jax.Array, on: jax.Array, value: jax.Array) -> 
     return jnp.where(col, value[:, None], table)
 
 
-def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, tokens, tok_mask, teacher, key, *,
+def finetune_rollout(trained_params, frozen_params, episode: EpisodeArrays, tokens, tok_mask, teacher, key, *,
                      env: NavEnv, cfg, tables=None, house=None, adjacency=None) -> RolloutOut:
     """B slots of 1 + R queued episodes over T = scan_steps(cfg.train) planning steps, each episode cut at
     cfg.train.finetune_max_steps (module docstring).
 
-    planner_params: params['planner'] (the only differentiated input); frozen_params: the rest of `model.init`'s
-    tree (its 'planner' entry is ignored); episode: batched EpisodeArrays (P, ...), P = B * (1 + R) slot-major;
+    trained_params: the top-level modules of `model.init`'s tree that fine-tuning differentiates
+    (train.finetune_modules: {'planner': ...}, and 'text' where the instruction encoder learns too);
+    frozen_params: the rest (entries named in trained_params are ignored); episode: batched EpisodeArrays (P, ...), P = B * (1 + R) slot-major;
     tokens, tok_mask (P, L); teacher (B,) bool per slot, True: execute the expert's label, False: sample from
     s_final; tables (target tables) and house (P,) rows: read for model.external_waypoints and, with adjacency
     (P, V, V), by discrete mode (the navigation graph: tables.vp_xy / vp_mask of each house)."""
@@ -143,12 +144,14 @@ def finetune_rollout(planner_params, frozen_params, episode: EpisodeArrays, toke
     max_steps = tcfg.finetune_max_steps
     k_reset, k_loop = jax.random.split(key)
     # the matmul kernels in model.compute_dtype once, not per step (model's functions then cast nothing)
-    planner_params = cast_kernels(planner_params, mcfg.compute_dtype)
+    trained_params = cast_kernels(trained_params, mcfg.compute_dtype)
     frozen_params = cast_kernels(frozen_params, mcfg.compute_dtype)
-    params = {**frozen_params, "planner": planner_params}
-    # Frozen modules (text encoder, Model I) run in evaluation mode (no dropout) and carry no gradient (the gradient
-    # is taken with respect to planner_params alone); the planner, the only module that learns, runs in training
-    # mode (its dropout on). The instruction's projection T' is the planner's, so it learns.
+    params = {**frozen_params, **trained_params}
+    planner_params = trained_params["planner"]
+    # Model I runs in evaluation mode (no dropout) and carries no gradient (stop_gradient below; the gradient is
+    # taken with respect to trained_params alone); the planner runs in training mode (its dropout on). The
+    # instruction is encoded once per episode, before the scan, in evaluation mode; it carries the gradient into
+    # the text encoder where trained_params holds 'text', and the instruction's projection T' is the planner's.
     texts = _slots(model_lib.encode_instruction(params, tokens, tok_mask, mcfg), b, q_n)
     # every pooled episode reset once here: a refill is then a row select, not an MJX reset inside the scan
     starts = _slots(jax.vmap(env.reset)(pool_reset_keys(k_reset, b, q_n), episode), b, q_n)

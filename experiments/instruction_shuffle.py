@@ -14,7 +14,11 @@ A model that reads the instruction should lose much of its SR; a language-blind 
   once, so the shuffled row sees the same distribution of instructions as the true one. It exists when no path
   holds more than half of the house's episodes; otherwise each episode draws a donor of another path at random
   (with replacement).
-- Dropped: an episode whose house has no other path has no donor. It is left out of the shuffled row (rather than
+- Another goal: a donor path whose goal lies within the success radius of the episode's goal (env.success_distance,
+  geodesic) is no donor: its instruction leads where the episode's does, so following it succeeds. In the tiny
+  houses 43 % of the other paths of a house ended within 3 m of an episode's goal, which put a perfect
+  instruction follower's shuffled SR near 43 % (issue 40).
+- Dropped: an episode whose house has no other path ending farther than that has no donor. It is left out of the shuffled row (rather than
   kept with its own instruction, which would inflate the row towards the true one), and the count is reported
   (metrics 'dropped', the table's note).
 - Deterministic: the donors are a function of the episodes' order, their house and path keys and `eval.seed`
@@ -31,9 +35,10 @@ import numpy as np
 from .user_errors import UserError
 
 __all__ = ["MODES", "SHUFFLED_SUFFIX", "parse_instructions", "derangement_within_houses", "path_key",
-           "shuffle_episodes", "row_name", "file_tag"]
+           "goals_far", "shuffle_episodes", "row_name", "file_tag"]
 
 MODES = ("true", "shuffled")
+PERMUTATION_TRIES = 16      # permutations drawn per house before per-episode draws (derangement_within_houses)
 SHUFFLED_SUFFIX = ", shuffled instructions"
 
 
@@ -47,16 +52,20 @@ def parse_instructions(text: str) -> list[str]:
     return list(dict.fromkeys(modes))
 
 
-def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashable], seed: int) -> np.ndarray:
+def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashable], seed: int,
+                              far: np.ndarray | None = None) -> np.ndarray:
     """(n,) int64 donor index of each of n episodes: an episode of the same house with another path key, or -1
     where the house has a single path. houses, paths: (n,) hashable keys (a path key only compares within its
-    house); seed: eval.seed.
+    house); seed: eval.seed; far: None, or (n, n) bool, far[i, j] whether j may give i its instruction (j's goal
+    far enough from i's): donors are then also far, and an episode with no far donor gets -1.
 
     Per house, with n_h episodes in groups of equal path key, m the largest group: when 2 m <= n_h the donors are a
     permutation of the house's episodes (the groups laid out contiguously in a random order, each shuffled, then
     a cyclic shift by d, d uniform in [m, n_h - m]: a group of size s <= m is left by any shift with
     s <= d <= n_h - s, so no episode receives an instruction of its own path); otherwise uniform draws from the
-    other paths' episodes, with replacement (no permutation exists)."""
+    other paths' episodes, with replacement (no permutation exists). With `far`, a permutation is kept only if
+    every donor is far (the first draw is the one without `far`; up to PERMUTATION_TRIES draws); otherwise each
+    episode draws uniformly from its far donors of other paths, with replacement."""
     n = len(houses)
     if len(paths) != n:
         raise ValueError(f"houses, paths: expected equal lengths, got {n} and {len(paths)}")
@@ -64,6 +73,9 @@ def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashab
     by_house: dict = {}
     for i, h in enumerate(houses):
         by_house.setdefault(h, []).append(i)
+    if far is not None and np.shape(far) != (n, n):
+        raise ValueError(f"far: expected shape ({n}, {n}), got {np.shape(far)}")
+    ok = (lambda i, j: True) if far is None else (lambda i, j: bool(far[i, j]))
     for h, idx in by_house.items():
         groups: dict = {}
         for i in idx:
@@ -73,17 +85,23 @@ def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashab
         rng = np.random.default_rng([int(seed), zlib.crc32(repr(h).encode())])
         glist = [groups[k] for k in groups]
         m = max(len(g) for g in glist)
-        if 2 * m <= len(idx):
+        placed = False
+        for _ in range(PERMUTATION_TRIES if 2 * m <= len(idx) else 0):
             order = []
             for g in rng.permutation(len(glist)):
                 order += [glist[g][k] for k in rng.permutation(len(glist[g]))]
             d = int(rng.integers(m, len(order) - m + 1))
-            for k, i in enumerate(order):
-                donor[i] = order[(k + d) % len(order)]
-        else:
+            pairs = [(i, order[(k + d) % len(order)]) for k, i in enumerate(order)]
+            if all(ok(i, j) for i, j in pairs):
+                for i, j in pairs:
+                    donor[i] = j
+                placed = True
+                break
+        if not placed:
             for i in idx:
-                others = [j for j in idx if paths[j] != paths[i]]
-                donor[i] = others[int(rng.integers(len(others)))]
+                others = [j for j in idx if paths[j] != paths[i] and ok(i, j)]
+                if others:
+                    donor[i] = others[int(rng.integers(len(others)))]
     return donor
 
 
@@ -96,12 +114,35 @@ def path_key(ep) -> tuple:
     return ("path", tuple(np.round(np.asarray(ep.ref_viewpoints, np.float64), 3).ravel().tolist()))
 
 
-def shuffle_episodes(episodes: list, seed: int) -> tuple[list, list[str]]:
+def goals_far(episodes: list, min_distance: float) -> np.ndarray | None:
+    """(n, n) bool: far[i, j] when episode j's goal lies more than min_distance geodesic metres from episode i's
+    (read from i's geodesic field; other houses False); None where min_distance <= 0 (no constraint)."""
+    if min_distance <= 0:
+        return None
+    from envs_mjx.navgraph import geodesic_lookup
+    n = len(episodes)
+    far = np.zeros((n, n), bool)
+    by_house: dict = {}
+    for i, e in enumerate(episodes):
+        by_house.setdefault(e.scene_id, []).append(i)
+    for idx in by_house.values():
+        goals = np.stack([np.asarray(episodes[j].arrays.goal_xy, np.float32) for j in idx])
+        for i in idx:
+            a = episodes[i].arrays
+            d = np.asarray(geodesic_lookup(a.field, a.field_origin, a.field_resolution, goals))
+            far[i, idx] = d > min_distance
+    return far
+
+
+def shuffle_episodes(episodes: list, seed: int, min_goal_distance: float = 0.0) -> tuple[list, list[str]]:
     """HostEpisodes with their instructions replaced by their donors' (`derangement_within_houses` over the
-    scene ids and `path_key`s) -> (the shuffled episodes, each a copy whose `instruction` is the donor's, in the
-    input order; the ids of the dropped episodes, whose house has no other path). Nothing else changes: start,
-    goal and every metric's reference are the episode's own."""
-    donor = derangement_within_houses([e.scene_id for e in episodes], [path_key(e) for e in episodes], seed)
+    scene ids and `path_key`s; with min_goal_distance > 0, only donors whose goal lies farther than that from the
+    episode's, geodesically: the evaluation passes env.success_distance, so following the donor's instruction to
+    its end never succeeds) -> (the shuffled episodes, each a copy whose `instruction` is the donor's, in the input
+    order; the ids of the dropped episodes, which have no such donor). Nothing else changes: start, goal and every
+    metric's reference are the episode's own."""
+    donor = derangement_within_houses([e.scene_id for e in episodes], [path_key(e) for e in episodes], seed,
+                                      goals_far(episodes, min_goal_distance))
     out, dropped = [], []
     for e, j in zip(episodes, donor):
         if j < 0:

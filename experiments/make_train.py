@@ -231,7 +231,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         stage1 = trainable_mask(params, include=[".".join(p) for p in PERCEPTION_MODULES])
         # a trained waypoint predictor (train.waypoint_predictor) stays frozen: no update, no weight decay
         stage2 = trainable_mask(params, exclude=("waypoint_predictor",) if "waypoint_predictor" in params else ())
-        ft = trainable_mask(params, include=("planner",))
+        ft = trainable_mask(params, include=tcfg.finetune_modules)
         return stage1, stage2, ft
 
     p_optim, f_optim = pretrain_optim(cfg), finetune_optim(cfg)
@@ -454,7 +454,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
 
     queue = 1 + tcfg.finetune_refills       # episodes per rollout slot (finetune_rollout's module docstring)
 
-    def finetune_loss(planner_params, frozen, episode, tokens, tok_mask, house, adjacency, tables, key):
+    def finetune_loss(trained, frozen, episode, tokens, tok_mask, house, adjacency, tables, key):
         """Inputs: B * queue pooled episodes, slot-major (row i * queue + j: slot i's j-th). Each group (teacher,
         student) rolls out the same B slots, so a slot's queue sits beside it in the 2B-slot pool (and on its
         device when the batch is sharded). ce_*: mean CE over the group's counted steps (all its episodes); sr_ and
@@ -474,7 +474,7 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         teacher = jnp.concatenate([jnp.full((b,), g == "teacher") for g in groups])
         ep2, tok2, mask2, house2, adj2, teacher = parallel.shard_batch(
             (ep2, cat(tokens), cat(tok_mask), cat(house), cat(adjacency), teacher), mesh)
-        out = finetune_rollout(planner_params, frozen, ep2, tok2, mask2, teacher, key, env=env, cfg=cfg,
+        out = finetune_rollout(trained, frozen, ep2, tok2, mask2, teacher, key, env=env, cfg=cfg,
                                tables=tables, house=house2, adjacency=adj2)
         terms = {}
         for i, g in enumerate(groups):
@@ -500,13 +500,14 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
         idx = sample_indices(k_batch, data.ep_house.shape[0], tcfg.finetune_batch * queue)
         episode, extras = episode_batch(data, idx)
         params = state["params"]
-        frozen = {k: v for k, v in params.items() if k != "planner"}
+        trained = {k: v for k, v in params.items() if k in tcfg.finetune_modules}
+        frozen = {k: v for k, v in params.items() if k not in tcfg.finetune_modules}
         _, _, ft = masks_for(params)
-        (loss, metrics), g_planner = jax.value_and_grad(finetune_loss, has_aux=True)(
-            params["planner"], frozen, episode, extras.tokens, extras.tok_mask, extras.house, extras.adjacency,
+        (loss, metrics), g_trained = jax.value_and_grad(finetune_loss, has_aux=True)(
+            trained, frozen, episode, extras.tokens, extras.tok_mask, extras.house, extras.adjacency,
             data.tables, k_loss)
         loss, metrics = inject_nan(loss, metrics, FINETUNE_TERMS, it, poison)
-        grads = {**jax.tree_util.tree_map(jnp.zeros_like, frozen), "planner": g_planner}
+        grads = {**jax.tree_util.tree_map(jnp.zeros_like, frozen), **g_trained}
         new_params, new_opt, stats = adamw_update(grads, state["opt"], params, f_optim, trainable=ft, guard=loss)
         return {"params": new_params, "opt": new_opt, "key": key}, {**metrics, **stats}
 

@@ -158,7 +158,8 @@ def format_tables(results: dict) -> str:
 
 def shuffled_note(results: dict) -> str:
     """One line per row evaluated with shuffled instructions: what the row is, and the episodes it left out per
-    family and split (their house has no other path to take an instruction from); '' when there is none."""
+    family and split (their house has no other path, ending beyond the success radius, to take an instruction
+    from); '' when there is none."""
     lines = []
     for name, res in results.items():
         runs = [(f, s, m) for f, by_split in res.items() for s, m in by_split.items()
@@ -168,8 +169,9 @@ def shuffled_note(results: dict) -> str:
         left = ", ".join(f"{_SHORT.get(f, f)} {SPLIT_TITLES.get(s, s)} {int(m.get('dropped', 0))} of "
                          f"{int(m.get('dropped', 0)) + int(m.get('n', 0))}" for f, s, m in runs)
         lines.append(f"*{name}*: the same model with each episode's instruction replaced by the instruction of "
-                     f"another path in the same house (start, house and goal unchanged); episodes left out because "
-                     f"their house has no other path: {left}.")
+                     f"another path in the same house whose goal lies beyond the success radius of the episode's "
+                     f"(start, house and goal unchanged); episodes left out because their house has no such path: "
+                     f"{left}.")
     return "\n".join(lines)
 
 

@@ -150,8 +150,8 @@ def test_reverie_arrays_and_pictures(built):
 
 
 def test_goals_per_start_and_the_shared_start_count(built):
-    """The R2R and RxR splits have CFG.data.*_goals_per_start goals per start (at most; R2R train: every start
-    but where a house ran out), and the manifest's count of episodes sharing their start with another goal equals
+    """The R2R and RxR splits have CFG.data.*_goals_per_start goals per start (at most; R2R train: most starts,
+    the others where a house had no further goal data.goal_separation away), and the manifest's count of episodes sharing their start with another goal equals
     one made here from the episode files' raw JSON."""
     import gzip
     m = ds.load_manifest(built)
@@ -172,7 +172,7 @@ def test_goals_per_start_and_the_shared_start_count(built):
             assert (st["shared_start_episodes"], st["starts"]) == (shared, len(goals)), (fam, split)
             assert max(sizes) <= k[fam]
             if fam == "SynR2R-CE" and split == "train":
-                assert sizes.count(k[fam]) >= len(sizes) - 1 and shared >= len(raw) // 2
+                assert 2 * sizes.count(k[fam]) >= len(sizes) and shared >= len(raw) // 2
 
 
 def test_dataset_slot_limits_cover_every_house(built):

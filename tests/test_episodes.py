@@ -324,11 +324,12 @@ def _r2r_ok(ctx, d):
             & (geo >= d.r2r_min_geodesic) & (geo <= d.r2r_max_geodesic))
 
 
-@pytest.mark.parametrize("k", [2, 3])
-def test_goals_per_start(ctxs, k):
-    """k distinct goals per start, one start heading per start, every unordered pair once; a start with fewer
-    goals had no other usable goal (checked where the sampler could take every pair: n unbounded)."""
-    d = dataclasses.replace(CFG.data, r2r_goals_per_start=k, rxr_goals_per_start=k)
+@pytest.mark.parametrize("k,sep", [(2, 0.0), (3, 0.0), (2, 3.0)])
+def test_goals_per_start(ctxs, k, sep):
+    """k distinct goals per start, one start heading per start, every unordered pair once, the goals of a start
+    at least data.goal_separation apart (geodesic); a start with fewer goals had no other usable goal that far
+    from its goals (checked where the sampler could take every pair: n unbounded)."""
+    d = dataclasses.replace(CFG.data, r2r_goals_per_start=k, rxr_goals_per_start=k, goal_separation=sep)
     full = 0
     for ctx in ctxs:
         for fn, n in ((E.sample_r2r, 6), (E.sample_rxr, 4), (E.sample_r2r, 10 ** 6)):
@@ -344,6 +345,8 @@ def test_goals_per_start(ctxs, k):
             for start, g in groups.items():
                 goals = [p.path[-1] for p in g]
                 assert len(set(goals)) == len(goals) <= k and len({p.start_yaw for p in g}) == 1
+                geo = ctx.navgraph.vp_geodesic
+                assert all(geo[a, b] >= sep for a in goals for b in goals if a != b)
                 full += len(goals) == k
             if n == 10 ** 6:           # every pair was open to the sampler: short groups are the house's limit
                 ok = _r2r_ok(ctx, d)
@@ -352,5 +355,10 @@ def test_goals_per_start(ctxs, k):
                     if len(g) < k:
                         others = set().union(*(u for t, u in used.items() if t != s))
                         free = {j for j in np.nonzero(ok[s])[0] if (min(s, j), max(s, j)) not in others | before}
-                        assert free == {p.path[-1] for p in g}
-    assert full >= 3 * len(ctxs)
+                        goals = {p.path[-1] for p in g}
+                        assert goals <= free
+                        geo = ctx.navgraph.vp_geodesic
+                        assert all(any(geo[j, a] < sep for a in goals) for j in free - goals)
+    assert full >= (3 if sep == 0 else 1) * len(ctxs)
+    assert E.goals_apart(ctxs[0].navgraph.vp_geodesic, 0.0) is None      # 0: no rule (the sampling without it)
+

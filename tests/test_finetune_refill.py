@@ -8,8 +8,10 @@
    compiled in this process on the same inputs): bit-for-bit.
 3. A negative train.finetune_refills stops in `get_config` with one line naming the key.
 4. Busy-ness: with R = 2 the fraction of active slot-steps over the same scan length is higher than with R = 0 on
-   the same first episodes (sampled rollouts of the untrained policy, which stop early).
+   the same first episodes (sampled rollouts of the untrained policy, under a rollout key where it stops early).
 5. `bench_train --refills` parses its values and refuses negative ones naming the flag.
+6. train.finetune_modules: with 'text' among the trained modules the rollout's CE carries a gradient into the text
+   encoder (finite, not all zero) and the rollout itself is unchanged; an invalid module list is a one-line error.
 
 Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run)
 and finetune_max_steps 2 keep each of the five rollout programs small (forward only, XLA's cheap code generation).
@@ -57,7 +59,7 @@ def setup(tiny_params):
     return cfg, data, episode_batch(data, idx), make_env(cfg.env), tiny_params
 
 
-def _rollout(setup, rows, teacher, fn=None, **train):
+def _rollout(setup, rows, teacher, fn=None, key=7, **train):
     """RolloutOut (host arrays) of `fn` (default finetune_rollout) over pooled episodes `rows` of the fixture's."""
     from experiments.finetune_rollout import finetune_rollout
     from p3nav_jax.layers import cheap_jit
@@ -66,10 +68,12 @@ def _rollout(setup, rows, teacher, fn=None, **train):
     rows = jnp.asarray(rows)
     take = lambda x: x[rows]
     frozen = {k: v for k, v in params.items() if k != "planner"}
+    # today's function takes the trained modules as a dict; the one before refilling took the planner's tree
+    trained = params["planner"] if fn is not None else {"planner": params["planner"]}
     f = cheap_jit(lambda pp, fr, ep, tok, msk, tch, key, house, adj, tables: (fn or finetune_rollout)(
         pp, fr, ep, tok, msk, tch, key, env=env, cfg=cfg, tables=tables, house=house, adjacency=adj))
-    out = f(params["planner"], frozen, jax.tree_util.tree_map(take, episode), take(extras.tokens),
-            take(extras.tok_mask), jnp.asarray(teacher), jax.random.key(7), take(extras.house),
+    out = f(trained, frozen, jax.tree_util.tree_map(take, episode), take(extras.tokens),
+            take(extras.tok_mask), jnp.asarray(teacher), jax.random.key(key), take(extras.house),
             take(extras.adjacency), data.tables)
     return jax.device_get(out)
 
@@ -118,12 +122,19 @@ def _before_refill():
 
 @pytest.fixture(scope="module")
 def first_episodes(setup):
-    """The R = 0 rollout of slots (teacher, student) over the pool's first episodes of each slot."""
-    return _rollout(setup, [0, 1 + REFILLS], [True, False])
+    """(key, the R = 0 rollout of slots (teacher, student) over the pool's first episodes of each slot), the
+    first rollout key from 7 on under which the untrained student ends its episode early (STOP sampled within
+    the scan), so that refilling has idle slot-steps to fill; the compiled rollout is reused for every key."""
+    for key in range(7, 39):
+        out = _rollout(setup, [0, 1 + REFILLS], [True, False], key=key)
+        if out.active.mean() < 1.0:
+            return key, out
+    pytest.fail("no rollout key in 7..38 lets the student end early: nothing to refill")
 
 
 def test_no_refills_is_the_rollout_before_refilling(setup, first_episodes):
-    old = _rollout(setup, [0, 1 + REFILLS], [True, False], fn=_before_refill())
+    key, first_episodes = first_episodes
+    old = _rollout(setup, [0, 1 + REFILLS], [True, False], fn=_before_refill(), key=key)
     for name in old._fields:
         np.testing.assert_array_equal(getattr(first_episodes, name), getattr(old, name), err_msg=name)
     assert first_episodes.scored.all() and first_episodes.finished.all()
@@ -138,8 +149,9 @@ def test_negative_refills_is_a_one_line_config_error():
 
 
 def test_refills_keep_more_slot_steps_busy(setup, first_episodes):
+    key, first_episodes = first_episodes
     q = 1 + REFILLS
-    out = _rollout(setup, np.arange(2 * q), [True, False], finetune_refills=REFILLS)
+    out = _rollout(setup, np.arange(2 * q), [True, False], key=key, finetune_refills=REFILLS)
     base, refill = first_episodes.active.mean(), out.active.mean()
     print(f"active slot-steps: R=0 {base:.3f}, R={REFILLS} {refill:.3f}")
     # the same first episodes, the same keys: the slots run them identically until they end
@@ -154,3 +166,36 @@ def test_bench_refills_flag():
     for bad in ("-1", "two"):
         with pytest.raises(ValueError, match="--refills"):
             parse_refills(bad)
+
+
+def test_text_encoder_gets_the_rollout_gradient(setup, first_episodes):
+    key, first_episodes = first_episodes
+    from experiments.finetune_rollout import finetune_rollout
+    from p3nav_jax.layers import cheap_jit
+    cfg, data, (episode, extras), env, params = setup
+    rows = jnp.asarray([0, 1 + REFILLS])
+    take = lambda x: x[rows]
+    trained = {k: params[k] for k in ("planner", "text")}
+    frozen = {k: v for k, v in params.items() if k not in trained}
+
+    def loss(tr):
+        out = finetune_rollout(tr, frozen, jax.tree_util.tree_map(take, episode), take(extras.tokens),
+                               take(extras.tok_mask), jnp.asarray([True, False]), jax.random.key(key), env=env,
+                               cfg=cfg,
+                               tables=data.tables, house=take(extras.house), adjacency=take(extras.adjacency))
+        return out.ce.sum(), out
+    (_, out), grads = cheap_jit(jax.value_and_grad(loss, has_aux=True))(trained)
+    out = jax.device_get(out)
+    np.testing.assert_allclose(out.ce, first_episodes.ce, rtol=RTOL, atol=ATOL)
+    np.testing.assert_array_equal(out.node, first_episodes.node)
+    g = jax.tree_util.tree_leaves(grads["text"])
+    assert all(np.isfinite(np.asarray(x)).all() for x in g)
+    assert sum(float(jnp.abs(x).sum()) for x in g) > 0, "no gradient reached the text encoder"
+
+
+@pytest.mark.parametrize("bad", ["text", "planner,perception"])
+def test_finetune_modules_must_name_the_planner_and_text_only(bad):
+    from experiments.configs import ConfigError
+    with pytest.raises(ConfigError) as e:
+        _cfg(f"train.finetune_modules={bad}")
+    assert "train.finetune_modules" in str(e.value) and "\n" not in str(e.value)

@@ -4,9 +4,10 @@
 the navigation graph's neighbours as candidates (env.candidates=graph), so the planner's choice is the only thing
 being learnt: the expert's next viewpoint is always among the candidates, and the planner has to pick it, and STOP
 at the goal, from its graph memory and the instruction. The training episodes come in groups sharing one start
-pose with different goals (data.r2r_goals_per_start): of two episodes with one start pose a planner that ignores
-the instruction succeeds on one at most, so with every episode sharing its start (checked) an SR above 50 % needs
-the instruction.
+pose with different goals (data.r2r_goals_per_start), at least data.goal_separation (3 m, the success radius)
+apart along the floor: a planner that ignores the instruction walks both episodes of a start alike, and stopping at
+either goal fails the other; with at least half the episodes sharing their start with another goal (checked), an
+SR of 90 % needs the instruction.
 
 Every iteration runs all N_EPISODES episodes twice (teacher and student forcing, train.finetune_batch =
 N_EPISODES); the student's sampled success rate (metric sr_student) over the last WINDOW iterations must reach
@@ -44,7 +45,11 @@ def history():
     bd.build(cfg, out_root=cfg.train.data_root, progress=False)
     data = load_train_data(cfg, max_episodes=N_EPISODES)
     starts = np.round(np.asarray(data.start)[:, :2], 3)
-    shared = sum(int((starts == s).all(-1).sum() > 1) for s in starts)
+    goals = np.round(np.asarray(data.goal), 3)
+    # episodes whose start pose is another episode's with another goal (the two instructions of one path share
+    # their start and their goal: they do not count)
+    shared = sum(int(((starts == starts[i]).all(-1) & (goals != goals[i]).any(-1)).any())
+                 for i in range(len(starts)))
     data = jax.tree_util.tree_map(jax.numpy.asarray, data)
     fns, _, step = compiled_steps(cfg)
     state = fns.finetune_init(model.init(jax.random.key(0), cfg.model), jax.random.key(1))

@@ -26,9 +26,10 @@ CFG = get_config("tiny")
 episodes_st = st.lists(st.tuples(st.integers(0, 3), st.integers(0, 3)), min_size=0, max_size=24)
 
 
-def _check(houses, paths, donor):
+def _check(houses, paths, donor, far=None):
     n = len(houses)
     assert donor.shape == (n,)
+    ok = np.ones((n, n), bool) if far is None else far
     for h in set(houses):
         idx = [i for i in range(n) if houses[i] == h]
         n_paths = len({paths[i] for i in idx})
@@ -37,9 +38,13 @@ def _check(houses, paths, donor):
             continue
         for i in idx:
             j = donor[i]
-            assert 0 <= j < n and houses[j] == h and paths[j] != paths[i]
+            allowed = [k for k in idx if paths[k] != paths[i] and ok[i, k]]
+            if not allowed:
+                assert j == -1                                 # no other path ending far enough: dropped
+                continue
+            assert 0 <= j < n and houses[j] == h and paths[j] != paths[i] and ok[i, j]
         largest = max(Counter(paths[i] for i in idx).values())
-        if 2 * largest <= len(idx):                            # a permutation exists: each instruction used once
+        if far is None and 2 * largest <= len(idx):            # a permutation exists: each instruction used once
             assert sorted(donor[i] for i in idx) == idx
 
 
@@ -52,6 +57,19 @@ def test_donors_are_a_derangement_within_houses(eps, seed):
     assert np.array_equal(donor, IS.derangement_within_houses(houses, paths, seed))       # same seed, same shuffle
 
 
+@given(episodes_st, st.integers(0, 2 ** 31 - 1), st.data())
+def test_donors_respect_the_goal_distance(eps, seed, data):
+    houses = [f"houses/{h:06d}.glb" for h, _ in eps]
+    paths = [("path", h, p) for h, p in eps]
+    n = len(eps)
+    far = np.array(data.draw(st.lists(st.booleans(), min_size=n * n, max_size=n * n)), bool).reshape(n, n)
+    donor = IS.derangement_within_houses(houses, paths, seed, far)
+    _check(houses, paths, donor, far)
+    # every pair far: the draw without the constraint, donor for donor
+    assert np.array_equal(IS.derangement_within_houses(houses, paths, seed, np.ones((n, n), bool)),
+                          IS.derangement_within_houses(houses, paths, seed))
+
+
 def test_seed_changes_the_shuffle_and_bad_lengths_fail():
     houses = ["a"] * 12
     paths = [k // 2 for k in range(12)]                        # 6 paths, 2 instructions each
@@ -61,6 +79,8 @@ def test_seed_changes_the_shuffle_and_bad_lengths_fail():
         _check(houses, paths, np.array(d))
     with pytest.raises(ValueError, match="equal lengths"):
         IS.derangement_within_houses(["a", "b"], [0], 0)
+    with pytest.raises(ValueError, match="far: expected shape"):
+        IS.derangement_within_houses(["a", "b"], [0, 1], 0, np.ones((3, 3), bool))
 
 
 @dataclasses.dataclass
@@ -85,6 +105,42 @@ def _episodes():
             _Ep("c1", "C", "find the mug on the table", np.array([[3.0, 0.0]]), 4),
             _Ep("c2", "C", "find the lamp", np.array([[5.0, 0.0]]), 5)]
     return out
+
+
+def _goal_arrays(goal):
+    """The EpisodeArrays fields the goal-distance rule reads: a free 16 m square, geodesic = straight-line metres
+    to `goal` (xy)."""
+    res, origin = 0.25, np.array([-4.0, -4.0], np.float32)
+    ys, xs = np.mgrid[0:64, 0:64]
+    cells = origin + res * np.stack([xs, ys], -1)
+    field = np.linalg.norm(cells - np.asarray(goal, np.float32), axis=-1).astype(np.float32)
+    return SimpleNamespace(goal_xy=np.asarray(goal, np.float32), field=field, field_origin=origin,
+                           field_resolution=np.float32(res))
+
+
+def _host(e, goal):
+    from experiments import eval_data as D
+    return D.HostEpisode(e.episode_id, "SynR2R-CE", e.scene_id, e.instruction, _goal_arrays(goal), e.ref_viewpoints,
+                         e.ref_viewpoints, e.ref_viewpoints, 1.0, None, None, None, None, -1, None, None)
+
+
+def test_donors_end_beyond_the_success_radius():
+    """Paths 0 and 1 of house A end 1 m apart, path 2 8 m away: with a 3 m radius, 0 and 1 take 2's instruction
+    only, and 2 takes 0's or 1's; with radius 0 (no rule) 0 and 1 may trade."""
+    goals = {0: (0.0, 0.0), 1: (1.0, 0.0), 2: (8.0, 0.0)}
+    eps = [_host(e, goals[int(e.episode_id[1])]) for e in _episodes()[:6]]
+    text_path = {e.instruction: int(e.episode_id[1]) for e in eps}
+    far = IS.goals_far(eps, 3.0)
+    assert far.shape == (6, 6) and not far[0, 2] and far[0, 4] and IS.goals_far(eps, 0.0) is None
+    for seed in range(6):
+        out, dropped = IS.shuffle_episodes(eps, seed, min_goal_distance=3.0)
+        assert dropped == []
+        for e in out:
+            own, got = int(e.episode_id[1]), text_path[e.instruction]
+            assert (got == 2) if own in (0, 1) else (got in (0, 1))
+    traded = {(int(e.episode_id[1]), text_path[e.instruction]) for s in range(8)
+              for e in IS.shuffle_episodes(eps, s)[0]}
+    assert (0, 1) in traded or (1, 0) in traded
 
 
 def test_shuffle_episodes_swaps_only_the_text():
@@ -133,10 +189,7 @@ def _fake_rollout(truth: dict):
 
 
 def test_evaluate_gives_both_rows_and_the_note(monkeypatch):
-    from experiments import eval_data as D
-    eps = [D.HostEpisode(e.episode_id, "SynR2R-CE", e.scene_id, e.instruction, None, e.ref_viewpoints,
-                         e.ref_viewpoints, e.ref_viewpoints, 1.0, None, None, None, None, -1, None, None)
-           for e in _episodes()[:8]]
+    eps = [_host(e, (4.0 * int(e.episode_id[1]), 0.0)) for e in _episodes()[:8]]      # goals 4 m apart
     truth = {e.episode_id: e.instruction for e in eps}
     monkeypatch.setattr(EV.R, "run_batches", _fake_rollout(truth))
     prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False, modules=False), None, None)
@@ -170,12 +223,9 @@ def test_trainer_table_has_the_shuffled_row_and_says_what_the_rows_are(monkeypat
     """`make train`'s end-of-run table (experiments.train._evaluate): the model with its true and its shuffled
     instructions beside the baselines (eval.train_instructions, default true,shuffled), and lines saying what the
     run and each row are; a bad eval.train_instructions is a config error."""
-    from experiments import eval_data as D
     from experiments import train as T
     from experiments.configs import ConfigError, apply_overrides
-    eps = [D.HostEpisode(e.episode_id, "SynR2R-CE", e.scene_id, e.instruction, None, e.ref_viewpoints,
-                         e.ref_viewpoints, e.ref_viewpoints, 1.0, None, None, None, None, -1, None, None)
-           for e in _episodes()[:8]]
+    eps = [_host(e, (4.0 * int(e.episode_id[1]), 0.0)) for e in _episodes()[:8]]
     monkeypatch.setattr(EV.R, "run_batches", _fake_rollout({e.episode_id: e.instruction for e in eps}))
     prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False, modules=False), None, None)
     assert CFG.eval.train_instructions == ("true", "shuffled") and CFG.eval.pictures == 0

@@ -145,12 +145,14 @@ def tiny_graph() -> Config:
     minutes. Discrete mode with the graph's neighbours as candidates (the R2R setting), for fine-tuning and for the
     evaluation (eval.discrete='all': SynR2R-CE's episodes on the graph, reported as SynR2R); no pretraining (its
     compile alone is some 3 minutes on 2 cores), so perception and the text encoder stay at their initialisation
-    and the planner reads them as fixed random features. 36 training houses (546 episodes; tiny: 3, 36) and 4
+    and the planner reads them as fixed random features. 36 training houses (540 episodes; tiny: 3, 36) and 4
     unseen houses (88 episodes); a fixed 300 iterations, so the result does not depend on the machine's speed.
     Chosen from runs on a shared 2-core CPU (2026-12-22, SynR2R val_unseen, seed 0; experiments/results/
     2026-12-22_cpu_tiny_graph): 12 houses over-fit (SR 36.5 after 149 iterations, 19.2 after 522, on 52 episodes);
-    36 houses gave SR 40.9 after 150 iterations and 46.6 [36.4, 56.8] after 300 (random waypoints 8.0), but 39.8
-    with shuffled instructions: the planner does not yet follow the instruction in unseen houses."""
+    36 houses gave SR 40.9 after 150 iterations and 46.6 after 300. With the goals of a start 3 m apart
+    (data.goal_separation) and the shuffled row's donors ending beyond the success radius: SR 42.0 [31.8, 52.3],
+    shuffled instructions 34.1, random waypoints 5.7; the planner does not yet follow the instruction, not even on
+    its training episodes (SR 40.8, shuffled 46.7 on 120 of them)."""
     return derive(tiny(), "tiny-graph", env=dict(mode="discrete", candidates="graph"),
                   data=dict(train_houses=36, r2r_paths_train=8, val_unseen_houses=4, r2r_paths_unseen=16,
                             test_unseen_houses=2),

@@ -66,6 +66,7 @@ RULES: dict[str, _Rule] = {
     "data.r2r_paths_unseen": _at_least(1),
     "data.r2r_instructions_per_path": _at_least(1), "data.rxr_paths_train": _at_least(1),
     "data.r2r_goals_per_start": _at_least(1), "data.rxr_goals_per_start": _at_least(1),
+    "data.goal_separation": _at_least(0.0),
     "data.rxr_paths_val_seen": _at_least(1), "data.rxr_paths_unseen": _at_least(1),
     "data.rxr_instructions_per_path": _at_least(1), "data.reverie_targets_train": _at_least(1),
     "data.reverie_targets_val_seen": _at_least(1), "data.reverie_targets_unseen": _at_least(1),
@@ -184,6 +185,10 @@ def check_config(cfg) -> None:
     if values.get("train.waypoint_predictor") and not values.get("model.external_waypoints"):
         raise ConfigError(f"config key 'train.waypoint_predictor' = {values['train.waypoint_predictor']!r} needs "
                           f"model.external_waypoints=true (the predictor replaces the external ground truth)")
+    modules = values.get("train.finetune_modules")
+    if modules is not None and ("planner" not in modules or not set(modules) <= {"planner", "text"}):
+        raise _fail("train.finetune_modules", "'planner' or 'planner,text' (fine-tuning always trains the planner; "
+                    "Model I stays frozen)", ",".join(modules))
     split = values.get("eval.split")
     if split is not None:
         from envs_mjx.episodes import SPLITS

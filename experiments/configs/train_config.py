@@ -51,6 +51,10 @@ class TrainConfig:
     finetune_batch: int = 8
     finetune_lr: float = 1e-5
     finetune_warmup: int = 0
+    # Top-level modules of the parameter tree that fine-tuning trains: "planner" always (the paper: "updates
+    # restricted to the planning decoder"), "text" too to fine-tune the instruction encoder with it (as ETPNav and
+    # DUET fine-tune their language encoder); Model I (perception) is always frozen here.
+    finetune_modules: tuple[str, ...] = ("planner",)
     finetune_max_steps: int = 15         # planning steps of an episode (ETPNav: 15 for R2R, 25 for RxR)
     # Slot refilling (experiments.finetune_rollout): each of the rollout's slots has 1 + finetune_refills episodes
     # queued per iteration; a slot whose episode ends (STOP, env.max_episode_steps or finetune_max_steps planning
