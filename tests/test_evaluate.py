@@ -227,6 +227,7 @@ def test_figure3_matches_numpy_over_the_recorded_steps(runs, prep):
     spec = T.target_spec(CFG.model, CFG.data, CFG.env.scene)
     lookup = jax.jit(lambda h, p: T.batch_targets(prep.tables, h, p, spec))
     results = {"P3Nav": {}}
+    with_wp = 0
     for fam in FAMS:
         m, recs = runs[("model", fam)]
         results["P3Nav"][fam] = {SPLIT: m}
@@ -244,8 +245,11 @@ def test_figure3_matches_numpy_over_the_recorded_steps(runs, prep):
         cos = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
         assert m["map_cos"] == pytest.approx(cos.mean(), abs=1e-5) and -1 <= m["map_cos"] <= 1
         # waypoints: pooled %Open, Chamfer and Hausdorff over the steps where both sets are non-empty
+        # (NaN where the untrained head predicted no waypoint at any step: a family of this tiny split may have
+        # none; at least one family must have some, checked after the loop)
         pm, gm = st["wp_pred_mask"], st["wp_gt_mask"]
-        assert m["wp_open"] == pytest.approx((st["wp_open"] & pm).sum() / pm.sum(), abs=1e-9)
+        assert m["wp_open"] == pytest.approx((st["wp_open"] & pm).sum() / pm.sum() if pm.any() else math.nan,
+                                             abs=1e-9, nan_ok=True)
         ch, ha = [], []
         for k in range(len(pm)):
             if pm[k].any() and gm[k].any():
@@ -253,17 +257,21 @@ def test_figure3_matches_numpy_over_the_recorded_steps(runs, prep):
                                    - st["wp_gt"][k][gm[k]].astype(np.float64)[None], axis=-1)
                 ch.append(0.5 * (d.min(1).mean() + d.min(0).mean()))
                 ha.append(max(d.min(1).max(), d.min(0).max()))
-        assert ch, fam
-        assert m["wp_chamfer"] == pytest.approx(np.mean(ch), abs=1e-5) and m["wp_chamfer"] >= 0
-        assert m["wp_hausdorff"] == pytest.approx(np.mean(ha), abs=1e-5) and m["wp_hausdorff"] >= m["wp_chamfer"]
+        with_wp += bool(ch)
+        if ch:
+            assert m["wp_chamfer"] == pytest.approx(np.mean(ch), abs=1e-5) and m["wp_chamfer"] >= 0
+            assert m["wp_hausdorff"] == pytest.approx(np.mean(ha), abs=1e-5) and m["wp_hausdorff"] >= m["wp_chamfer"]
+        else:
+            assert math.isnan(m["wp_chamfer"]) and math.isnan(m["wp_hausdorff"]), fam
         # detection: each step an image, every query a detection
         det = bev_map_mar(st["det_box"], st["det_score"], st["det_cls"], np.ones(st["det_score"].shape, bool),
                           st["gt_box"], st["gt_cls"], st["gt_mask"], CFG.model.num_object_classes)
         assert (m["det_map"], m["det_mar"]) == (det["map"], det["mar"])
         assert 0 <= m["det_map"] <= 1 and 0 <= m["det_mar"] <= 1
-        assert all(math.isfinite(m[k]) for k in MM.SUMMARY_KEYS)
+        assert all(math.isfinite(m[k]) for k in MM.SUMMARY_KEYS if not (k.startswith("wp_") and not ch)), fam
         for pol in ("random", "expert"):                               # no modules: no Figure 3 numbers
             assert "module_steps" not in runs[(pol, fam)][0]
+    assert with_wp >= 1, "no family had a step with predicted and ground-truth waypoints"
     md = TB.format_tables(results)
     t3 = _md_table(md, "**Figure 3.**")
     assert t3[0][:3] == ["Methods", "Family", "BEV mAP@0.5↑"] and len(t3) == 1 + len(FAMS)
