@@ -132,7 +132,8 @@ def finetune_rollout(trained_params, frozen_params, episode: EpisodeArrays, toke
 
     trained_params: the top-level modules of `model.init`'s tree that fine-tuning differentiates
     (train.finetune_modules: {'planner': ...}, and 'text' where the instruction encoder learns too);
-    frozen_params: the rest (entries named in trained_params are ignored); episode: batched EpisodeArrays (P, ...), P = B * (1 + R) slot-major;
+    frozen_params: the rest (entries named in trained_params are ignored); episode: batched EpisodeArrays (P, ...),
+    P = B * (1 + R) slot-major;
     tokens, tok_mask (P, L); teacher (B,) bool per slot, True: execute the expert's label, False: sample from
     s_final; tables (target tables) and house (P,) rows: read for model.external_waypoints and, with adjacency
     (P, V, V), by discrete mode (the navigation graph: tables.vp_xy / vp_mask of each house)."""

@@ -18,9 +18,9 @@ A model that reads the instruction should lose much of its SR; a language-blind 
   geodesic) is no donor: its instruction leads where the episode's does, so following it succeeds. In the tiny
   houses 43 % of the other paths of a house ended within 3 m of an episode's goal, which put a perfect
   instruction follower's shuffled SR near 43 % (issue 40).
-- Dropped: an episode whose house has no other path ending farther than that has no donor. It is left out of the shuffled row (rather than
-  kept with its own instruction, which would inflate the row towards the true one), and the count is reported
-  (metrics 'dropped', the table's note).
+- Dropped: an episode whose house has no other path ending farther than that has no donor. It is left out of the
+  shuffled row (rather than kept with its own instruction, which would inflate the row towards the true one), and
+  the count is reported (metrics 'dropped', the table's note).
 - Deterministic: the donors are a function of the episodes' order, their house and path keys and `eval.seed`
   (per house `np.random.default_rng([seed, crc32(house)])`, no Python `hash`, which is salted per process).
 """
@@ -75,7 +75,7 @@ def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashab
         by_house.setdefault(h, []).append(i)
     if far is not None and np.shape(far) != (n, n):
         raise ValueError(f"far: expected shape ({n}, {n}), got {np.shape(far)}")
-    ok = (lambda i, j: True) if far is None else (lambda i, j: bool(far[i, j]))
+    ok = np.ones((n, n), bool) if far is None else np.asarray(far, bool)
     for h, idx in by_house.items():
         groups: dict = {}
         for i in idx:
@@ -92,14 +92,14 @@ def derangement_within_houses(houses: Sequence[Hashable], paths: Sequence[Hashab
                 order += [glist[g][k] for k in rng.permutation(len(glist[g]))]
             d = int(rng.integers(m, len(order) - m + 1))
             pairs = [(i, order[(k + d) % len(order)]) for k, i in enumerate(order)]
-            if all(ok(i, j) for i, j in pairs):
+            if all(ok[i, j] for i, j in pairs):
                 for i, j in pairs:
                     donor[i] = j
                 placed = True
                 break
         if not placed:
             for i in idx:
-                others = [j for j in idx if paths[j] != paths[i] and ok(i, j)]
+                others = [j for j in idx if paths[j] != paths[i] and ok[i, j]]
                 if others:
                     donor[i] = others[int(rng.integers(len(others)))]
     return donor
@@ -119,18 +119,21 @@ def goals_far(episodes: list, min_distance: float) -> np.ndarray | None:
     (read from i's geodesic field; other houses False); None where min_distance <= 0 (no constraint)."""
     if min_distance <= 0:
         return None
+    import jax
     from envs_mjx.navgraph import geodesic_lookup
     n = len(episodes)
     far = np.zeros((n, n), bool)
     by_house: dict = {}
     for i, e in enumerate(episodes):
         by_house.setdefault(e.scene_id, []).append(i)
+    # one batched lookup per house: every episode's field (a house's fields share its grid) at every goal
+    lookup = jax.vmap(geodesic_lookup, in_axes=(0, 0, 0, None))
     for idx in by_house.values():
-        goals = np.stack([np.asarray(episodes[j].arrays.goal_xy, np.float32) for j in idx])
-        for i in idx:
-            a = episodes[i].arrays
-            d = np.asarray(geodesic_lookup(a.field, a.field_origin, a.field_resolution, goals))
-            far[i, idx] = d > min_distance
+        arr = [episodes[i].arrays for i in idx]
+        goals = np.stack([np.asarray(a.goal_xy, np.float32) for a in arr])
+        d = np.asarray(lookup(*(np.stack([np.asarray(getattr(a, k), np.float32) for a in arr])
+                                for k in ("field", "field_origin", "field_resolution")), goals))
+        far[np.ix_(idx, idx)] = d > min_distance
     return far
 
 

@@ -183,9 +183,9 @@ def _row_legend(cfg, policy: str, mode: str) -> str:
     """What one row of the end-of-run table is, in words (experiments.eval_policies, instruction_shuffle)."""
     e = cfg.eval
     if mode == "shuffled":
-        return ("the same model, each episode's instruction replaced by one of another path of the same house whose goal "
-                "lies beyond the success radius of its own (the note above): a model that follows the instruction loses SR here, a language-blind walking prior "
-                "keeps it")
+        return ("the same model, each episode's instruction replaced by one of another path of the same house whose "
+                "goal lies beyond the success radius of its own (the note above): a model that follows the "
+                "instruction loses SR here, a language-blind walking prior keeps it")
     return {"model": "the trained model, argmax over its planner's choices, reading the episode's own instruction",
             "random": f"random waypoints (heading uniform, {e.random_min_distance:g} to {e.random_max_distance:g} m "
                       f"away; STOP with probability {e.random_stop_prob:g} per planning step), a lower bound",

@@ -151,8 +151,8 @@ def test_reverie_arrays_and_pictures(built):
 
 def test_goals_per_start_and_the_shared_start_count(built):
     """The R2R and RxR splits have CFG.data.*_goals_per_start goals per start (at most; R2R train: most starts,
-    the others where a house had no further goal data.goal_separation away), and the manifest's count of episodes sharing their start with another goal equals
-    one made here from the episode files' raw JSON."""
+    the others where a house had no further goal data.goal_separation away), and the manifest's count of episodes
+    sharing their start with another goal equals one made here from the episode files' raw JSON."""
     import gzip
     m = ds.load_manifest(built)
     k = {"SynR2R-CE": CFG.data.r2r_goals_per_start, "SynRxR-CE": CFG.data.rxr_goals_per_start}

@@ -332,6 +332,7 @@ def test_goals_per_start(ctxs, k, sep):
     d = dataclasses.replace(CFG.data, r2r_goals_per_start=k, rxr_goals_per_start=k, goal_separation=sep)
     full = 0
     for ctx in ctxs:
+        geo = ctx.navgraph.vp_geodesic
         for fn, n in ((E.sample_r2r, 6), (E.sample_rxr, 4), (E.sample_r2r, 10 ** 6)):
             before = {(0, 5)}
             excl = set(before)
@@ -345,7 +346,6 @@ def test_goals_per_start(ctxs, k, sep):
             for start, g in groups.items():
                 goals = [p.path[-1] for p in g]
                 assert len(set(goals)) == len(goals) <= k and len({p.start_yaw for p in g}) == 1
-                geo = ctx.navgraph.vp_geodesic
                 assert all(geo[a, b] >= sep for a in goals for b in goals if a != b)
                 full += len(goals) == k
             if n == 10 ** 6:           # every pair was open to the sampler: short groups are the house's limit
@@ -357,8 +357,6 @@ def test_goals_per_start(ctxs, k, sep):
                         free = {j for j in np.nonzero(ok[s])[0] if (min(s, j), max(s, j)) not in others | before}
                         goals = {p.path[-1] for p in g}
                         assert goals <= free
-                        geo = ctx.navgraph.vp_geodesic
                         assert all(any(geo[j, a] < sep for a in goals) for j in free - goals)
     assert full >= (3 if sep == 0 else 1) * len(ctxs)
     assert E.goals_apart(ctxs[0].navgraph.vp_geodesic, 0.0) is None      # 0: no rule (the sampling without it)
-
