@@ -175,7 +175,8 @@ def _panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, size=(3
     return img
 
 
-def plot_curves(records: list[dict], path, panels: list[tuple[str, str, list[str]]] | None = None) -> str:
+def plot_curves(records: list[dict], path, panels: list[tuple[str, str, list[str]]] | None = None,
+                x_title: str = "iteration") -> str:
     """Write a PNG of training curves, panels stacked vertically. panels: (title, phase, keys) with keys of the
     records (e.g. 'loss/total'); records carry 'phase' and 'step'. Default: one panel per phase with every
     numeric 'loss/...' key. Returns the path."""
@@ -195,7 +196,8 @@ def plot_curves(records: list[dict], path, panels: list[tuple[str, str, list[str
                 series[k.split("/", 1)[-1]] = (np.array([r["step"] for r in rows], np.float64),
                                                np.array([r[k] for r in rows], np.float64))
         units = {k.split("/", 1)[0] for k in keys}
-        imgs.append(_panel(series, title, y_title={"loss"}.issuperset(units) and "loss" or "value"))
+        imgs.append(_panel(series, title, x_title=x_title,
+                           y_title={"loss"}.issuperset(units) and "loss" or "value"))
     img = np.concatenate(imgs, 0) if imgs else _panel({}, "no records")
     path = str(path)
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -253,10 +253,11 @@ def _evaluate(cfg, params, out: Path, log, prepared=None, iterations: dict | Non
 
 def _write_pictures(cfg, prep, records: dict, out: Path, log) -> None:
     """Strips of the first eval.pictures model episodes of the end-of-run evaluation (experiments.visualize)."""
-    from .eval_data import canonical_family
+    from .eval_data import canonical_family, result_family
     from .visualize import write_records
     fam = canonical_family(cfg.train.family)
-    recs = records[(_ROW_NAMES["model"], fam)][:cfg.eval.pictures]
+    # the records are keyed by the family's name in the results (SynR2R for SynR2R-CE run on the graph)
+    recs = records[(_ROW_NAMES["model"], result_family(cfg, fam))][:cfg.eval.pictures]
     written = write_records(cfg, prep, fam, recs, out)
     log("pictures: " + ", ".join(str(png) for png, _ in written))
 

@@ -642,6 +642,42 @@ def test_trainer_evaluation_draws_pictures_through_the_same_program(runs, root, 
         f"episode_SynR2R-CE_{i}.{ext}" for i in first for ext in ("png", "mp4"))
 
 
+@pytest.mark.parametrize("discrete, label", [("reverie", "SynR2R-CE"), ("all", "SynR2R")])
+def test_trainer_pictures_take_the_model_row_under_its_result_name(monkeypatch, tmp_path, discrete, label):
+    """The strips read the model's records under the family's name in the results: SynR2R-CE run on the graph
+    (eval.discrete=all) is filed as SynR2R; the episodes are still loaded as SynR2R-CE's."""
+    from experiments import train as T
+    cfg = apply_overrides(CFG, ["eval.pictures=1", f"eval.discrete={discrete}"])
+    calls = []
+    monkeypatch.setattr(VZ, "write_records", lambda c, prep, fam, recs, out: calls.append((fam, recs)) or [])
+    T._write_pictures(cfg, None, {("P3Nav", label): [{"id": 0}, {"id": 1}]}, tmp_path, log=lambda s: None)
+    assert calls == [("SynR2R-CE", [{"id": 0}])]
+
+
+def test_learning_curve_evaluates_every_checkpoint(runs, prep, params, tmp_path, capsys):
+    """experiments.learning_curve: one point per checkpoint, its SR the evaluation's of those parameters, its x the
+    logged wall clock at the checkpoint's step; a run without checkpoints is a one-line error."""
+    from experiments import learning_curve as LC
+    run = tmp_path / "run"
+    for step in (0, 5):
+        save_checkpoint(run / "checkpoints", step, params, {}, to_dict(CFG))
+    log = [{"step": s, "phase": "finetune", "elapsed": 100.0 + s} for s in (0, 2, 4, 6)]
+    (run / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+    out = LC.run_curve(CFG, run, SPLIT, prepared=prep)
+    want = runs[("model", "SynR2R-CE")][0]["sr"]
+    assert [p["step"] for p in out["points"]] == [0, 5]
+    assert [p["elapsed_s"] for p in out["points"]] == [100.0, 104.0]
+    assert all(p["sr"] == pytest.approx(want) and 0 <= p["sr_shuffled"] <= 1 for p in out["points"])
+    assert json.loads((run / "learning_curve.json").read_text()) == json.loads(json.dumps(out))
+    assert cv2.imread(str(run / "learning_curve.png")) is not None
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(SystemExit) as e:
+        LC.main(["--config", "tiny", "--run", str(empty)])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "--run" in err and "\n" not in err
+
+
 def test_reference_dtw_is_textbook_dtw():
     """The row-wise prefix-min DTW used as the reference above equals the plain cell-by-cell recurrence."""
     rng = np.random.default_rng(0)

@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Issue 40's GPU recipe on the navigation graph: `paper_gpu_run.sh` with CONFIG=tiny-graph (the planner of `tiny`
+# learning the graph, no pretraining) at GPU scale, then the learning curve (every kept checkpoint on val_unseen,
+# true and shuffled instructions: experiments.learning_curve) and val_seen, within one 10-minute command.
+# Everything lands in $OUT: eval.md, learning_curve.png, val_seen.md and all.tar (logs, summary, train.jsonl,
+# the curve's JSON, the picture strip, the val_seen results), the tar rewritten after each stage, so a cut run
+# keeps what it finished.
+#   needs: .whl and .textmodel (the tokenizer files are enough: the tiny text encoder is random).
+#   TRAIN_HOUSES (400), VAL_HOUSES (12), FINETUNE_S (150), FINETUNE_ITERS (1200), BATCH (64), CKPT_EVERY (300),
+#   LIMIT (430: the training script's budget, data build included; the curve and val_seen take ~220 s more);
+#   SETS: more --set overrides after the recipe's own. NO_INSTALL=1 tries it on a CPU.
+# The recipe's own overrides: dropout 0.1 and the text encoder fine-tuned with the planner (no pretraining here,
+# so fine-tuning is the only place it learns). H100 figures: experiments/results/2026-12-22_h100_tiny-graph.
+set -u
+T0=$(date +%s)
+OUT=${OUT:-/tmp/out}
+W=/tmp/recipe_out
+RUN=$PWD/runs/gpu_tiny-graph
+rm -rf "$W" "$RUN"; mkdir -p "$W" "$OUT"     # a new run each time (the settings may differ)
+R="--set train.finetune_batch=${BATCH:-64} --set eval.max_episodes=0 --set eval.batch_size=${BATCH:-64}"
+R="$R --set train.ckpt_every=${CKPT_EVERY:-300} --set train.keep_checkpoints=20 --set train.log_every=25"
+R="$R --set train.finetune_modules=planner,text --set model.dropout=0.1 ${SETS:-}"
+pack() {
+  cp "$RUN/eval.md" "$OUT/" 2>/dev/null; cp "$RUN/learning_curve.png" "$OUT/" 2>/dev/null
+  cp "$W/val_seen/tables.md" "$OUT/val_seen.md" 2>/dev/null
+  tar -C / -cf "$OUT/all.tar" --exclude="checkpoints" "${W#/}" "${RUN#/}" 2>/dev/null
+  echo "packed at $(( $(date +%s) - T0 )) s"
+}
+CONFIG=tiny-graph PRETRAIN_ITERS=0 FINETUNE_ITERS=${FINETUNE_ITERS:-1200} FINETUNE_S=${FINETUNE_S:-150} \
+  TRAIN_HOUSES=${TRAIN_HOUSES:-400} VAL_HOUSES=${VAL_HOUSES:-12} BASELINES=random,expert LIMIT=${LIMIT:-430} \
+  OUT=$W SETS="$R" bash "$(dirname "$0")/paper_gpu_run.sh"
+pack
+. "$(dirname "$0")/gpu_common.sh"
+NO_INSTALL=1 gpu_install >/dev/null; export PYTHONPATH=/tmp/site:$PWD/.textmodel:$PWD
+gpu_xla_env
+D="--set data.train_houses=${TRAIN_HOUSES:-400} --set data.val_unseen_houses=${VAL_HOUSES:-12}"
+D="$D --set data.test_unseen_houses=1"        # paper_gpu_run.sh's data settings, so the same dataset is read
+S="$D --set env.mode=discrete --set env.agent.solver_iterations=2 $R"
+python3 -m experiments.learning_curve --config tiny-graph --run "$RUN" $S 2>&1 | drop_warp_noise | tee "$W/curve.log"
+pack
+python3 -m experiments.evaluate --config tiny-graph --checkpoint "$RUN/checkpoints" --split val_seen \
+  --family r2r --policy model,random,expert --instructions true,shuffled \
+  --max-episodes "${VAL_SEEN_EPISODES:-256}" --out "$W/val_seen" $S 2>&1 | drop_warp_noise \
+  | tee "$W/val_seen.log" | tail -30
+pack
+echo "recipe done at $(( $(date +%s) - T0 )) s"
