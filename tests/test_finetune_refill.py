@@ -3,7 +3,7 @@
 1. Exactness: under teacher forcing (the executed node is the expert's label, no sampling; tiny's dropout is 0, so
    the planner's key changes nothing), a refill rollout (B = 2 slots of 1 + R = 3 episodes, a scan long enough for
    every episode to end) gives each pooled episode the CE, label and node sequence, final geodesic, STOP flag and
-   action count of the rollout of all 6 episodes side by side without refilling (R = 0, one episode per slot).
+   action count of the rollouts without refilling (R = 0, one episode per slot, two slots at a time).
 2. R = 0 gives the RolloutOut of the function before refilling (its source read from git at BEFORE_REFILL,
    compiled in this process on the same inputs): bit-for-bit.
 3. A negative train.finetune_refills stops in `get_config` with one line naming the key.
@@ -14,11 +14,13 @@
    encoder (finite, not all zero) and the rollout itself is unchanged; an invalid module list is a one-line error.
 
 Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run)
-and finetune_max_steps 2 keep each of the five rollout programs small (forward only, XLA's cheap code generation).
+and finetune_max_steps 2 keep each of the four rollout programs small (forward only, XLA's cheap code generation),
+and each is traced and compiled once however often it runs (`_program`); the gradient is the fifth program.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
 import subprocess
 import sys
@@ -32,8 +34,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 BEFORE_REFILL = "1d7c0e1"        # main's last commit before slot refilling
 MAX_STEPS, REFILLS = 2, 2
-# Test 1 compares the same per-row functions over batches of 2 and 6 rows: XLA may tile and fuse them
-# differently, so float32 rounding (2^-24 relative per operation, over the planner's few dozen layers) may differ
+# Test 1 compares the same per-row functions in two programs (the refill rollout and the plain one, two slots
+# each): XLA may tile and fuse them differently, so float32 rounding (2^-24 relative per operation, over the planner's few dozen layers) may differ
 # by ~1e-6 relative; 1e-4 leaves room and is far below what a wrong row, instruction or stale graph memory does
 # to a CE (order 0.1 to 1). Labels, nodes and STOP flags are compared exactly.
 RTOL, ATOL = 1e-4, 1e-5
@@ -59,22 +61,30 @@ def setup(tiny_params):
     return cfg, data, episode_batch(data, idx), make_env(cfg.env), tiny_params
 
 
+@functools.lru_cache(maxsize=None)
+def _program(fn, cfg):
+    """The compiled rollout of `fn` under `cfg`, one per (function, config): rows, teacher mask and key are its
+    arguments, so the many calls below of one program trace and compile it once."""
+    from envs_mjx.env import make_env
+    from p3nav_jax.layers import cheap_jit
+    env = make_env(cfg.env)
+    return cheap_jit(lambda pp, fr, ep, tok, msk, tch, key, house, adj, tables: fn(
+        pp, fr, ep, tok, msk, tch, key, env=env, cfg=cfg, tables=tables, house=house, adjacency=adj))
+
+
 def _rollout(setup, rows, teacher, fn=None, key=7, **train):
     """RolloutOut (host arrays) of `fn` (default finetune_rollout) over pooled episodes `rows` of the fixture's."""
     from experiments.finetune_rollout import finetune_rollout
-    from p3nav_jax.layers import cheap_jit
-    cfg, data, (episode, extras), env, params = setup
+    cfg, data, (episode, extras), _, params = setup
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **train))
     rows = jnp.asarray(rows)
     take = lambda x: x[rows]
     frozen = {k: v for k, v in params.items() if k != "planner"}
     # today's function takes the trained modules as a dict; the one before refilling took the planner's tree
     trained = params["planner"] if fn is not None else {"planner": params["planner"]}
-    f = cheap_jit(lambda pp, fr, ep, tok, msk, tch, key, house, adj, tables: (fn or finetune_rollout)(
-        pp, fr, ep, tok, msk, tch, key, env=env, cfg=cfg, tables=tables, house=house, adjacency=adj))
-    out = f(trained, frozen, jax.tree_util.tree_map(take, episode), take(extras.tokens),
-            take(extras.tok_mask), jnp.asarray(teacher), jax.random.key(key), take(extras.house),
-            take(extras.adjacency), data.tables)
+    out = _program(fn or finetune_rollout, cfg)(
+        trained, frozen, jax.tree_util.tree_map(take, episode), take(extras.tokens), take(extras.tok_mask),
+        jnp.asarray(teacher), jax.random.key(key), take(extras.house), take(extras.adjacency), data.tables)
     return jax.device_get(out)
 
 
@@ -88,20 +98,22 @@ def test_refill_rollout_equals_each_episode_alone(setup):
     q = 1 + REFILLS
     pool = np.arange(2 * q)                              # slot-major: row i * q + j
     out = _rollout(setup, pool, [True, True], finetune_refills=REFILLS, finetune_scan_steps=MAX_STEPS * q)
-    ref = _rollout(setup, pool, [True] * (2 * q))         # R = 0: every episode in a slot of its own
+    # R = 0: every episode in a slot of its own, two at a time (the program `first_episodes` runs)
+    alone = [_rollout(setup, pool[p:p + 2], [True, True]) for p in range(0, 2 * q, 2)]
     assert out.scored.all() and out.finished.all()        # the scan was long enough for every queued episode
     assert (out.queue.max(0) == REFILLS).all()            # both slots were refilled to their last episode
     for i in range(2):
         for j in range(q):
             p = i * q + j
-            got, want = _episode_steps(out, i, j), _episode_steps(ref, p, 0)
+            got, want = _episode_steps(out, i, j), _episode_steps(alone[p // 2], p % 2, 0)
             assert len(got[0]) == len(want[0]) >= 1, (i, j)
             np.testing.assert_allclose(got[0], want[0], rtol=RTOL, atol=ATOL, err_msg=f"ce of episode {p}")
             for name, a, b in zip(("counted", "label", "node"), got[1:], want[1:]):
                 np.testing.assert_array_equal(a, b, err_msg=f"{name} of episode {p}")
-    np.testing.assert_allclose(out.final_geodesic, ref.final_geodesic, rtol=RTOL, atol=ATOL)
-    np.testing.assert_array_equal(out.stopped, ref.stopped)
-    np.testing.assert_array_equal(out.low_level_steps, ref.low_level_steps)
+    per_episode = lambda name: np.concatenate([getattr(a, name) for a in alone])
+    np.testing.assert_allclose(out.final_geodesic, per_episode("final_geodesic"), rtol=RTOL, atol=ATOL)
+    np.testing.assert_array_equal(out.stopped, per_episode("stopped"))
+    np.testing.assert_array_equal(out.low_level_steps, per_episode("low_level_steps"))
 
 
 def _before_refill():
