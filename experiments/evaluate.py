@@ -283,7 +283,7 @@ class Prepared(NamedTuple):
     root: Path
     split: str
     max_episodes: int
-    episodes: dict
+    episodes: dict        # {family: episodes} and {(family, 'shuffled', seed, radius): (episodes, dropped)}
     sizes: D.Sizes
     spec: R.RolloutSpec
     tables: Any
@@ -352,6 +352,17 @@ def _family_episodes(cfg, prep: Prepared, fam: str) -> list[D.HostEpisode]:
     return prep.episodes[fam]
 
 
+def _shuffled_episodes(cfg, prep: Prepared, fam: str) -> tuple[list[D.HostEpisode], list[str]]:
+    """(episodes with shuffled instructions, ids dropped) of the family (`instruction_shuffle.shuffle_episodes`
+    from cfg.eval.seed), drawn once per prepared split and shuffle settings: the tables' emptiness check and the
+    evaluation read the same draw."""
+    key = (fam, "shuffled", cfg.eval.seed, cfg.env.success_distance)
+    if key not in prep.episodes:
+        prep.episodes[key] = IS.shuffle_episodes(_family_episodes(cfg, prep, fam), cfg.eval.seed,
+                                                 cfg.env.success_distance)
+    return prep.episodes[key]
+
+
 def _check_prepared(prep: Prepared, split: str, record: bool) -> None:
     if prep.split != split or prep.spec.record != bool(record):
         raise ValueError(f"prepared is for split {prep.split!r}, record={prep.spec.record}; asked for "
@@ -396,7 +407,9 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     if instructions not in IS.MODES:
         raise ValueError(f"instructions = {instructions!r}: expected one of {IS.MODES}")
     dropped: list[str] = []
-    if instructions == "shuffled":
+    if instructions == "shuffled" and episode_ids is None:
+        episodes, dropped = _shuffled_episodes(cfg, prep, fam)
+    elif instructions == "shuffled":                  # donors from the chosen episodes alone
         episodes, dropped = IS.shuffle_episodes(episodes, cfg.eval.seed, cfg.env.success_distance)
     if not episodes:
         why = f" ({len(dropped)} dropped: no other path of their house ends beyond the success radius)"
@@ -465,8 +478,7 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
             for f in families:
                 fam = D.canonical_family(f)
                 eps = _family_episodes(cfg, prep, fam)
-                if not eps or (mode == "shuffled"
-                               and not IS.shuffle_episodes(eps, cfg.eval.seed, cfg.env.success_distance)[0]):
+                if not eps or (mode == "shuffled" and not _shuffled_episodes(cfg, prep, fam)[0]):
                     continue
                 m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
                                          progress=progress, prepared=prep, instructions=mode)

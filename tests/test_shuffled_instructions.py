@@ -192,9 +192,14 @@ def test_evaluate_gives_both_rows_and_the_note(monkeypatch):
     eps = [_host(e, (4.0 * int(e.episode_id[1]), 0.0)) for e in _episodes()[:8]]      # goals 4 m apart
     truth = {e.episode_id: e.instruction for e in eps}
     monkeypatch.setattr(EV.R, "run_batches", _fake_rollout(truth))
-    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None, SimpleNamespace(record=False, modules=False), None, None)
+    draws = []
+    shuffle = IS.shuffle_episodes
+    monkeypatch.setattr(IS, "shuffle_episodes", lambda *a, **k: draws.append(1) or shuffle(*a, **k))
+    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None,
+                       SimpleNamespace(record=False, modules=False), None, None)
     res, recs = EV.evaluate(CFG, None, "val_unseen", ("r2r",), ("model", "random"), prepared=prep,
                             instructions=("true", "shuffled"))
+    assert len(draws) == 1, "the emptiness check and the evaluation must share one shuffle"
     assert list(res) == ["P3Nav", "P3Nav, shuffled instructions", "random"]
     true_m = res["P3Nav"]["SynR2R-CE"]["val_unseen"]
     shuf_m = res["P3Nav, shuffled instructions"]["SynR2R-CE"]["val_unseen"]
