@@ -8,6 +8,7 @@
 #   needs: .whl and .textmodel (the tokenizer files are enough: the tiny text encoder is random).
 #   TRAIN_HOUSES (400), VAL_HOUSES (12), FINETUNE_S (150), FINETUNE_ITERS (1200), BATCH (64), CKPT_EVERY (300),
 #   LIMIT (430: the training script's budget, data build included; the curve and val_seen take ~220 s more);
+#   PRETRAIN_ITERS (0: none, as tiny-graph), PRETRAIN_S (60): pretraining before fine-tuning (paper_gpu_run.sh's);
 #   SETS: more --set overrides after the recipe's own. NO_INSTALL=1 tries it on a CPU.
 # The recipe's own overrides: dropout 0.1 and the text encoder fine-tuned with the planner (no pretraining here,
 # so fine-tuning is the only place it learns). H100 figures: experiments/results/2026-12-22_h100_tiny-graph.
@@ -26,7 +27,7 @@ pack() {
   tar -C / -cf "$OUT/all.tar" --exclude="checkpoints" "${W#/}" "${RUN#/}" 2>/dev/null
   echo "packed at $(( $(date +%s) - T0 )) s"
 }
-CONFIG=tiny-graph PRETRAIN_ITERS=0 FINETUNE_ITERS=${FINETUNE_ITERS:-1200} FINETUNE_S=${FINETUNE_S:-150} \
+CONFIG=tiny-graph PRETRAIN_ITERS=${PRETRAIN_ITERS:-0} PRETRAIN_S=${PRETRAIN_S:-60} FINETUNE_ITERS=${FINETUNE_ITERS:-1200} FINETUNE_S=${FINETUNE_S:-150} \
   TRAIN_HOUSES=${TRAIN_HOUSES:-400} VAL_HOUSES=${VAL_HOUSES:-12} BASELINES=random,expert LIMIT=${LIMIT:-430} \
   OUT=$W SETS="$R" bash "$(dirname "$0")/paper_gpu_run.sh"
 pack
