@@ -1,13 +1,15 @@
-"""How the data of r36_sep3_goalword_300it was made: a copy of the tiny-graph dataset (its folder DATA/tiny-graph)
-whose SynR2R-CE instructions are all replaced by "Go to the ROOM." (the type of the room holding the goal).
-    cp -r DATA COPY && python make_goal_word_data.py COPY
+"""How the data of r36_sep3_goalword_300it was made: a copy of a tiny-graph dataset whose SynR2R-CE instructions
+are all replaced by "Go to the ROOM." (the type of the room holding the goal). The argument is the dataset's own
+folder (the one holding episodes/ and houses/: DATA/tiny-graph for the preset's settings, DATA/tiny-graph-data-HASH
+for others, as experiments.build_dataset.dataset_dir names it):
+    cp -r DATA COPY && python make_goal_word_data.py COPY/tiny-graph
     python -m experiments.train --config tiny-graph --out RUN --set train.data_root=COPY
 """
 import gzip, json, os, sys
 from envs_mjx import dataset as ds, episodes_io as eio
 from envs_mjx import instructions as ins
 from experiments.configs import get_config
-root = sys.argv[1] + "/tiny-graph"
+root = sys.argv[1]
 cfg = get_config("tiny-graph")
 cache = {}
 for split in ("train", "val_unseen", "val_seen", "test_unseen"):
