@@ -32,7 +32,7 @@ CONFIG=tiny-graph PRETRAIN_ITERS=${PRETRAIN_ITERS:-0} PRETRAIN_S=${PRETRAIN_S:-6
   OUT=$W SETS="$R" bash "$(dirname "$0")/paper_gpu_run.sh"
 pack
 . "$(dirname "$0")/gpu_common.sh"
-NO_INSTALL=1 gpu_install >/dev/null; export PYTHONPATH=/tmp/site:$PWD/.textmodel:$PWD
+NO_INSTALL=1 gpu_install >/dev/null      # the import path (the wheels were installed above)
 gpu_xla_env
 D="--set data.train_houses=${TRAIN_HOUSES:-400} --set data.val_unseen_houses=${VAL_HOUSES:-12}"
 D="$D --set data.test_unseen_houses=1"        # paper_gpu_run.sh's data settings, so the same dataset is read

@@ -16,14 +16,13 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from envs_mjx.dataset import atomic_write_json
 from p3nav_jax.checkpoint import list_checkpoints
 
 from . import evaluate as E
 from .configs import add_config_arguments
 from .logging_utils import plot_curves, read_jsonl
+from .user_errors import UserError, check_input_path, cli_main
 
 
 def _logged_at(records: list[dict], step: int) -> dict:
@@ -47,11 +46,11 @@ def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
     prepared: `evaluate.prepare(cfg, split)` to use (default: made here)."""
     ckpts = list_checkpoints(run / "checkpoints")
     if not ckpts:
-        raise E.UserError(f"--run {run}: no checkpoints under {run / 'checkpoints'}")
+        raise UserError(f"--run {run}: no checkpoints under {run / 'checkpoints'}")
     log = run / "train.jsonl"
     records = [r for r in read_jsonl(log) if "event" not in r] if log.exists() else []
     if not records:
-        raise E.UserError(f"--run {run}: no training records in {log} (the curve's x axis)")
+        raise UserError(f"--run {run}: no training records in {log} (the curve's x axis)")
     prep = prepared or E.prepare(cfg, split)
     out = {"config": cfg.name, "split": split, "family": "r2r", "points": []}
     for step, path in ckpts:
@@ -73,20 +72,22 @@ def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
     return out
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> int:
+    """The CLI; bad input (config, --run, --split, a checkpoint of another model) is one line and status 2,
+    before anything compiles (`user_errors.cli_main`)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_config_arguments(ap, default=None)
     ap.add_argument("--run", required=True, help="run directory (its checkpoints/ and train.jsonl)")
     ap.add_argument("--split", default="val_unseen", help="split to evaluate (default val_unseen)")
     args = ap.parse_args(argv)
+    from envs_mjx.episodes import SPLITS
     from .configs import get_config
     cfg = get_config(args.config, args.set)
-    try:
-        return run_curve(cfg, Path(args.run), args.split)
-    except E.UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    if args.split not in SPLITS:
+        raise UserError(f"--split {args.split!r}: expected one of {', '.join(SPLITS)}")
+    run_curve(cfg, check_input_path(args.run, "--run", "dir"), args.split)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli_main(main))

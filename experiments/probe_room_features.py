@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -94,8 +96,11 @@ def _split(cfg, params, split: str):
             return emb, f.cand_mask, to_world_frame(f.cand_pos, pose)
         return jax.lax.map(at, poses), valid
 
-    room = lambda scene, xy: (lambda r: -1 if r < 0 else ROOM_TYPES.index(scene.rooms[r].kind))(
-        ins.room_at(scene, xy))
+    def room(scene, xy) -> int:
+        """Index in ROOM_TYPES of the room holding xy, -1 outside every room (a wall line, a doorway)."""
+        r = ins.room_at(scene, xy)
+        return -1 if r < 0 else ROOM_TYPES.index(scene.rooms[r].kind)
+
     cx, cy = [], []
     n = data.start.shape[0]
     for i in range(0, n, BATCH):
@@ -135,20 +140,28 @@ def run(cfg, checkpoint: str | None = None) -> dict:
             "seconds": time.time() - t0}
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> int:
+    """The CLI; a bad config value, checkpoint or --out is one line and status 2 (`user_errors.cli_main`)."""
     from .configs import add_config_arguments, get_config
+    from .user_errors import check_input_path, check_output_dir
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_config_arguments(ap, default="tiny-graph")
     ap.add_argument("--checkpoint", default=None, help="parameters to probe (default: the initialisation)")
     ap.add_argument("--out", default=None, help="JSON file to write")
     args = ap.parse_args(argv)
-    out = run(get_config(args.config, args.set), args.checkpoint)
+    cfg = get_config(args.config, args.set)
+    if args.checkpoint:
+        check_input_path(args.checkpoint, "--checkpoint")
+    if args.out:
+        check_output_dir(Path(args.out).parent, "--out")
+    out = run(cfg, args.checkpoint)
     print(json.dumps(out))
     if args.out:
         from envs_mjx.dataset import atomic_write_json
         atomic_write_json(args.out, out, indent=1)
-    return out
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    from .user_errors import cli_main
+    sys.exit(cli_main(main))

@@ -16,7 +16,7 @@ from envs_mjx import dataset as ds
 from envs_mjx.navgraph import geodesic_lookup
 from experiments import ablate as AB
 from experiments import build_dataset as bd
-from experiments.user_errors import UserError
+from experiments.user_errors import UserError, cli_main
 from experiments import evaluate as EV
 from experiments import eval_data as D
 from experiments import eval_policies as EP
@@ -672,10 +672,9 @@ def test_learning_curve_evaluates_every_checkpoint(runs, prep, params, tmp_path,
     assert cv2.imread(str(run / "learning_curve.png")) is not None
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(SystemExit) as e:
-        LC.main(["--config", "tiny", "--run", str(empty)])
+    assert cli_main(LC.main, ["--config", "tiny", "--run", str(empty)]) == 2
     err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and "--run" in err and "\n" not in err
+    assert "--run" in err and "\n" not in err
 
 
 def test_reference_dtw_is_textbook_dtw():
