@@ -412,7 +412,20 @@ def _load_params(folder: Path) -> Params:
     cfg_path = _file(folder, "config.json")
     cfg = config_from_hf(json.loads(cfg_path.read_text()), str(cfg_path))
     weights = _file(folder, "model.safetensors")
-    return params_from_state_dict(load_file(str(weights)), cfg, str(weights))
+    return params_from_state_dict(dequantize_rows(load_file(str(weights))), cfg, str(weights))
+
+
+ROW_SCALE = "::row_scale"      # key suffix of the per-row scale of a tensor stored as int8 (experiments.pack_text_model)
+
+
+def dequantize_rows(state: dict) -> dict:
+    """A state dict whose int8 tensors `k` (with a scale `k + ROW_SCALE` per row) are read back as float32
+    `int8 * scale`; other tensors pass through. Keeps the loader independent of how a copy was packed."""
+    out = {k: v for k, v in state.items() if not k.endswith(ROW_SCALE)}
+    for k in out:
+        if k + ROW_SCALE in state:
+            out[k] = out[k].astype(np.float32) * state[k + ROW_SCALE].astype(np.float32)[:, None]
+    return out
 
 
 def load_pretrained(name: str = "all-MiniLM-L6-v2", folder: str | Path | None = None):

@@ -153,22 +153,46 @@ def test_padding_invariance_unit_norm_and_semantics(pretrained, fns):
 
 
 # --------------------------------------------------------------------------------------------- loading
-def test_half_size_copy_loads_and_embeds_close_to_the_original(pretrained, fns, tmp_path):
+# worst |difference| and least cosine of a copy's sentence embeddings against the original's (the NAV sentences;
+# the copy with int8 word embeddings measured 1.0e-3 and 0.99998 on 2026-12-22)
+COPY_WORST, COPY_LEAST_COS = 5e-3, 0.9999
+
+
+@pytest.mark.parametrize("int8", [False, True])
+def test_packed_copy_loads_and_embeds_close_to_the_original(pretrained, fns, tmp_path, int8):
     from experiments.pack_text_model import pack
+    from safetensors.numpy import load_file as load_st
 
     params, tok = pretrained
-    pkg, err = pack(tmp_path)
+    pkg, err = pack(tmp_path, int8=int8)
     assert 0 < err < 1e-3
-    half, tok2 = text.load_pretrained(folder=pkg / "model")
-    assert jax.tree.structure(half) == jax.tree.structure(params)
-    assert all(a.dtype == b.dtype == jnp.float32 for a, b in zip(jax.tree.leaves(half), jax.tree.leaves(params)))
+    stored = load_st(str(pkg / "model" / "model.safetensors"))
+    key = "embeddings.word_embeddings.weight"
+    assert (stored[key].dtype == np.int8) == int8 and ((key + text.ROW_SCALE) in stored) == int8
+    copy, tok2 = text.load_pretrained(folder=pkg / "model")
+    assert jax.tree.structure(copy) == jax.tree.structure(params)
+    assert all(a.dtype == b.dtype == jnp.float32 for a, b in zip(jax.tree.leaves(copy), jax.tree.leaves(params)))
     ids, mask = _batch(tok, NAV)
     assert np.array_equal(np.asarray(_batch(tok2, NAV)[0]), np.asarray(ids))
     _, emb = fns
-    e, e_half = np.asarray(emb(params, ids, mask)), np.asarray(emb(half, ids, mask))
-    assert np.max(np.abs(e - e_half)) < 5e-3 and np.min(np.sum(e * e_half, -1)) > 0.9999
+    e, e_copy = np.asarray(emb(params, ids, mask)), np.asarray(emb(copy, ids, mask))
+    assert np.max(np.abs(e - e_copy)) < COPY_WORST and np.min(np.sum(e * e_copy, -1)) > COPY_LEAST_COS
     with pytest.raises(FileExistsError):
         pack(tmp_path)
+
+
+def test_row_quantisation_round_trips_within_half_a_step():
+    from experiments.pack_text_model import quantize_rows
+
+    w = np.random.default_rng(0).normal(size=(50, 8)).astype(np.float32) * np.geomspace(1e-3, 10, 50)[:, None]
+    w[3] = 0.0                                                        # an all-zero row keeps its zeros
+    q, scale = quantize_rows(w)
+    bias = w[0].copy()
+    back = text.dequantize_rows({"w": q, "w" + text.ROW_SCALE: scale, "b": bias})
+    assert set(back) == {"w", "b"} and back["w"].dtype == np.float32 and back["b"] is bias
+    step = scale.astype(np.float32)[:, None]
+    assert np.all(np.abs(back["w"] - w) <= 0.5 * step + 1e-3 * np.abs(w) + 1e-12)
+    assert np.all(back["w"][3] == 0) and np.abs(q).max() == 127
 
 
 def test_loader_errors_name_the_missing_file_or_key(pretrained, tmp_path):
