@@ -352,14 +352,15 @@ def _family_episodes(cfg, prep: Prepared, fam: str) -> list[D.HostEpisode]:
     return prep.episodes[fam]
 
 
-def _shuffled_episodes(cfg, prep: Prepared, fam: str) -> tuple[list[D.HostEpisode], list[str]]:
+def _shuffled_episodes(cfg, prep: Prepared, fam: str, mode: str = "shuffled") -> tuple[list[D.HostEpisode],
+                                                                                       list[str]]:
     """(episodes with shuffled instructions, ids dropped) of the family (`instruction_shuffle.shuffle_episodes`
-    from cfg.eval.seed), drawn once per prepared split and shuffle settings: the tables' emptiness check and the
-    evaluation read the same draw."""
-    key = (fam, "shuffled", cfg.eval.seed, cfg.env.success_distance)
+    from cfg.eval.seed; mode 'same_start': donors from the episode's start only), drawn once per prepared split,
+    mode and shuffle settings: the tables' emptiness check and the evaluation read the same draw."""
+    key = (fam, mode, cfg.eval.seed, cfg.env.success_distance)
     if key not in prep.episodes:
         prep.episodes[key] = IS.shuffle_episodes(_family_episodes(cfg, prep, fam), cfg.eval.seed,
-                                                 cfg.env.success_distance)
+                                                 cfg.env.success_distance, from_same_start=mode == "same_start")
     return prep.episodes[key]
 
 
@@ -383,7 +384,8 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     split, shared between calls; episode_ids: evaluate only these episodes; instructions 'true' (the episodes' own)
     or 'shuffled' (each replaced by the instruction of another path in the same house, `instruction_shuffle`,
     from cfg.eval.seed, donors' goals farther than env.success_distance from the episode's; episodes without such a
-    donor are left out and counted in 'dropped').
+    donor are left out and counted in 'dropped') or 'same_start' (the same, donors starting at the episode's start
+    viewpoint only).
     -> (metrics: {metric: mean, 'sr_ci', 'spl_ci': [lo, hi], 'n', 'family', 'split', 'policy', 'instructions',
         'dropped', 'seconds'},
         records: one dict per episode: episode_id, metrics, path (T, 3) world poses, stopped, planning_steps,
@@ -407,10 +409,11 @@ def evaluate_split(cfg, params, split: str = "val_unseen", family: str = "r2r", 
     if instructions not in IS.MODES:
         raise ValueError(f"instructions = {instructions!r}: expected one of {IS.MODES}")
     dropped: list[str] = []
-    if instructions == "shuffled" and episode_ids is None:
-        episodes, dropped = _shuffled_episodes(cfg, prep, fam)
-    elif instructions == "shuffled":                  # donors from the chosen episodes alone
-        episodes, dropped = IS.shuffle_episodes(episodes, cfg.eval.seed, cfg.env.success_distance)
+    if instructions != "true" and episode_ids is None:
+        episodes, dropped = _shuffled_episodes(cfg, prep, fam, instructions)
+    elif instructions != "true":                      # donors from the chosen episodes alone
+        episodes, dropped = IS.shuffle_episodes(episodes, cfg.eval.seed, cfg.env.success_distance,
+                                                from_same_start=instructions == "same_start")
     if not episodes:
         why = f" ({len(dropped)} dropped: no other path of their house ends beyond the success radius)"
         raise ValueError(f"{fam} {split}: no episodes" + (why if dropped else ""))
@@ -460,12 +463,12 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
              prepared: Prepared | None = None, instructions: Iterable[str] = ("true",)) -> tuple[dict, dict]:
     """Every (policy, family) of one split through ONE compiled program (`sizes`: see prepare; `prepared`: a
     `prepare(...)` of this split to use instead of making one, e.g. when the caller draws pictures after).
-    instructions: the model's rows, 'true' and / or 'shuffled' (`evaluate_split`); the baselines do not read the
-    instruction and get one row each.
+    instructions: the model's rows, a subset of instruction_shuffle.MODES ('true', 'shuffled', 'same_start';
+    `evaluate_split`); the baselines do not read the instruction and get one row each.
     -> (results {row name: {family: {split: metrics}}} for `format_tables`, records {(row, family): records});
     family: `eval_data.result_family` (SynR2R / SynRxR for the CE families with eval.discrete = 'all');
     row name = name_of(policy) (default: 'P3Nav' for the model, the policy name otherwise), with ', shuffled
-    instructions' appended for the model's shuffled row (`instruction_shuffle.row_name`)."""
+    instructions' or ', same-start instructions' appended for those rows (`instruction_shuffle.row_name`)."""
     prep = prepared or prepare(cfg, split, root, max_episodes, record, sizes=sizes)
     name_of = name_of or (lambda p: "P3Nav" if p == "model" else p)
     modes = [m for m in IS.MODES if m in tuple(instructions)]
@@ -478,7 +481,7 @@ def evaluate(cfg, params, split: str = "val_unseen", families=("r2r", "rxr", "re
             for f in families:
                 fam = D.canonical_family(f)
                 eps = _family_episodes(cfg, prep, fam)
-                if not eps or (mode == "shuffled" and not _shuffled_episodes(cfg, prep, fam)[0]):
+                if not eps or (mode != "true" and not _shuffled_episodes(cfg, prep, fam, mode)[0]):
                     continue
                 m, recs = evaluate_split(cfg, params, split, fam, policy=policy, record=record, key=key,
                                          progress=progress, prepared=prep, instructions=mode)
@@ -568,7 +571,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--instructions", default="true", help="the model's rows: true (the episodes' own), shuffled "
                     "(each replaced by the instruction of another path in the same house whose goal lies beyond "
                     "env.success_distance of the episode's, from eval.seed; a row "
-                    "'P3Nav, shuffled instructions') or true,shuffled (both rows in one table)")
+                    "'P3Nav, shuffled instructions'), same_start (donors from the episode's start only: "
+                    "'P3Nav, same-start instructions'), or a comma-separated list (rows in one table)")
     ap.add_argument("--out", default=None, help="output folder (default {eval.out_dir}/NAME/eval/SPLIT)")
     return ap
 
@@ -610,7 +614,7 @@ def main(argv=None) -> dict:
     families = _families(args.family)
     policies = _policies(args.policy)
     modes = IS.parse_instructions(args.instructions)
-    if "shuffled" in modes and "model" not in policies:
+    if set(modes) - {"true"} and "model" not in policies:
         raise UserError(f"--instructions {args.instructions}: shuffled instructions need --policy model (the "
                         f"baselines do not read the instruction)")
     if args.max_episodes is not None and args.max_episodes < 0:
@@ -658,8 +662,8 @@ def main(argv=None) -> dict:
         write_predictions(out_dir / f"predictions_{split}_{fam}_{tag}.json", recs)
         m = results[row][fam][split]
         # the true rows' stats stay VLN-CE's form (metric means and "episodes"); the shuffled row's say so inside
-        extra = ({"instructions": "shuffled", "dropped_episodes": int(m.get("dropped", 0))}
-                 if m.get("instructions") == "shuffled" else None)
+        extra = ({"instructions": m["instructions"], "dropped_episodes": int(m.get("dropped", 0))}
+                 if m.get("instructions", "true") != "true" else None)
         write_vlnce_metrics(out_dir, f"{split}_{fam}_{tag}", recs, extra=extra)
     print(f"wrote {out_dir}/tables.md, results.json, predictions_*.json, per_episode_*.json and stats_*.json "
           f"({time.time() - t0:.0f} s)")

@@ -21,6 +21,14 @@ A model that reads the instruction should lose much of its SR; a language-blind 
 - Dropped: an episode whose house has no other path ending farther than that has no donor. It is left out of the
   shuffled row (rather than kept with its own instruction, which would inflate the row towards the true one), and
   the count is reported (metrics 'dropped', the table's note).
+- Same start (`--instructions same_start`, a diagnostic beside the issue's row): donors restricted further to paths
+  that start at the episode's start viewpoint (`start_key`; the data give several goals per start). The donor's
+  text is then a valid instruction from the very pose the agent stands at, to a goal beyond the success radius, so
+  the instruction is the only input that differs: a deterministic language-blind policy walks exactly as with its
+  own instruction (the row equals the true row on its episodes), a perfect follower fails every episode. With
+  donors of any start (the shuffled row) the text mostly describes a route from elsewhere (4 of 88 donors shared
+  the start on make train's val_unseen), which a model may answer with its prior. Episodes whose start has no
+  such path are dropped and counted, as above.
 - Deterministic: the donors are a function of the episodes' order, their house and path keys and `eval.seed`
   (per house `np.random.default_rng([seed, crc32(house)])`, no Python `hash`, which is salted per process).
 """
@@ -34,21 +42,23 @@ import numpy as np
 
 from .user_errors import UserError
 
-__all__ = ["MODES", "SHUFFLED_SUFFIX", "parse_instructions", "derangement_within_houses", "path_key",
-           "goals_far", "shuffle_episodes", "row_name", "file_tag"]
+__all__ = ["MODES", "SHUFFLED_SUFFIX", "SUFFIXES", "parse_instructions", "derangement_within_houses", "path_key",
+           "start_key", "goals_far", "shared_start", "shuffle_episodes", "row_name", "file_tag"]
 
-MODES = ("true", "shuffled")
+MODES = ("true", "shuffled", "same_start")
 PERMUTATION_TRIES = 16      # permutations drawn per house before per-episode draws (derangement_within_houses)
 SHUFFLED_SUFFIX = ", shuffled instructions"
+SUFFIXES = {"shuffled": SHUFFLED_SUFFIX, "same_start": ", same-start instructions"}   # row name per mode
+_TAGS = {"shuffled": "-shuffled", "same_start": "-same-start"}                       # file name per mode
 
 
 def parse_instructions(text: str) -> list[str]:
-    """`--instructions` value -> the modes in order, duplicates removed: 'true', 'shuffled', 'true,shuffled'.
-    UserError (one line, naming the option and the expected form) for anything else."""
+    """`--instructions` value -> the modes in order, duplicates removed: 'true', 'shuffled', 'true,shuffled',
+    'true,shuffled,same_start', ... UserError (one line, naming the option and the expected form) otherwise."""
     modes = [m.strip() for m in str(text).split(",")]
     if not modes or any(m not in MODES for m in modes):
-        raise UserError(f"--instructions {text!r}: expected true, shuffled or both comma-separated "
-                        f"(true,shuffled)")
+        raise UserError(f"--instructions {text!r}: expected comma-separated modes out of {', '.join(MODES)} "
+                        f"(e.g. true,shuffled)")
     return list(dict.fromkeys(modes))
 
 
@@ -114,6 +124,17 @@ def path_key(ep) -> tuple:
     return ("path", tuple(np.round(np.asarray(ep.ref_viewpoints, np.float64), 3).ravel().tolist()))
 
 
+def start_key(ep) -> tuple:
+    """The start viewpoint of an episode (its first reference viewpoint, rounded to the millimetre)."""
+    return tuple(np.round(np.asarray(ep.ref_viewpoints, np.float64)[0], 3).ravel().tolist())
+
+
+def shared_start(episodes: list) -> np.ndarray:
+    """(n, n) bool: same[i, j] when episodes i and j are of one house and start at one viewpoint."""
+    keys = [(e.scene_id, start_key(e)) for e in episodes]
+    return np.array([[a == b for b in keys] for a in keys], bool).reshape(len(keys), len(keys))
+
+
 def goals_far(episodes: list, min_distance: float) -> np.ndarray | None:
     """(n, n) bool: far[i, j] when episode j's goal lies more than min_distance geodesic metres from episode i's
     (read from i's geodesic field; other houses False); None where min_distance <= 0 (no constraint)."""
@@ -137,15 +158,19 @@ def goals_far(episodes: list, min_distance: float) -> np.ndarray | None:
     return far
 
 
-def shuffle_episodes(episodes: list, seed: int, min_goal_distance: float = 0.0) -> tuple[list, list[str]]:
+def shuffle_episodes(episodes: list, seed: int, min_goal_distance: float = 0.0,
+                     from_same_start: bool = False) -> tuple[list, list[str]]:
     """HostEpisodes with their instructions replaced by their donors' (`derangement_within_houses` over the
     scene ids and `path_key`s; with min_goal_distance > 0, only donors whose goal lies farther than that from the
     episode's, geodesically: the evaluation passes env.success_distance, so following the donor's instruction to
-    its end never succeeds) -> (the shuffled episodes, each a copy whose `instruction` is the donor's, in the input
-    order; the ids of the dropped episodes, which have no such donor). Nothing else changes: start, goal and every
-    metric's reference are the episode's own."""
-    donor = derangement_within_houses([e.scene_id for e in episodes], [path_key(e) for e in episodes], seed,
-                                      goals_far(episodes, min_goal_distance))
+    its end never succeeds; with from_same_start, only donors starting at the episode's start viewpoint) ->
+    (the shuffled episodes, each a copy whose `instruction` is the donor's, in the input order; the ids of the
+    dropped episodes, which have no such donor). Nothing else changes: start, goal and every metric's reference
+    are the episode's own."""
+    ok = goals_far(episodes, min_goal_distance)
+    if from_same_start:
+        ok = shared_start(episodes) & (True if ok is None else ok)
+    donor = derangement_within_houses([e.scene_id for e in episodes], [path_key(e) for e in episodes], seed, ok)
     out, dropped = [], []
     for e, j in zip(episodes, donor):
         if j < 0:
@@ -156,11 +181,15 @@ def shuffle_episodes(episodes: list, seed: int, min_goal_distance: float = 0.0) 
 
 
 def row_name(base: str, mode: str) -> str:
-    """Table row of a model row under an instruction mode: 'P3Nav' / 'P3Nav, shuffled instructions'."""
-    return base if mode == "true" else base + SHUFFLED_SUFFIX
+    """Table row of a model row under an instruction mode: 'P3Nav' / 'P3Nav, shuffled instructions' /
+    'P3Nav, same-start instructions'."""
+    return base if mode == "true" else base + SUFFIXES[mode]
 
 
 def file_tag(row: str) -> str:
     """The row's name in output file names (no spaces or commas): 'P3Nav, shuffled instructions' ->
-    'P3Nav-shuffled'; other rows unchanged."""
-    return row[:-len(SHUFFLED_SUFFIX)] + "-shuffled" if row.endswith(SHUFFLED_SUFFIX) else row
+    'P3Nav-shuffled', 'P3Nav, same-start instructions' -> 'P3Nav-same-start'; other rows unchanged."""
+    for mode, suffix in SUFFIXES.items():
+        if row.endswith(suffix):
+            return row[:-len(suffix)] + _TAGS[mode]
+    return row

@@ -13,8 +13,9 @@ them: rates in [0, 1] (printed x 100 as the paper does), NE in metres, optional 
 - Ablation tables (paper Tables 4-7, `format_ablation`): validation unseen, SynREVERIE SR, SPL | SynR2R-CE SR, SPL |
   SynRxR-CE SR, SPL, nDTW, SDTW, one row per variant.
 Markdown has no multi-column headers, so the group goes into each column title ("R2R-CE SR↑").
-- A row evaluated with shuffled instructions (metrics 'instructions' == 'shuffled', `experiments.instruction_shuffle`)
-  gets a note under the tables saying what it is and how many episodes it left out ('dropped').
+- A row evaluated with shuffled or same-start instructions (metrics 'instructions' == 'shuffled' / 'same_start',
+  `experiments.instruction_shuffle`) gets a note under the tables saying what it is and how many episodes it left
+  out ('dropped').
 """
 from __future__ import annotations
 
@@ -163,16 +164,21 @@ def shuffled_note(results: dict) -> str:
     lines = []
     for name, res in results.items():
         runs = [(f, s, m) for f, by_split in res.items() for s, m in by_split.items()
-                if isinstance(m, dict) and m.get("instructions") == "shuffled"]
+                if isinstance(m, dict) and m.get("instructions", "true") in _DONORS]
         if not runs:
             continue
         left = ", ".join(f"{_SHORT.get(f, f)} {SPLIT_TITLES.get(s, s)} {int(m.get('dropped', 0))} of "
                          f"{int(m.get('dropped', 0)) + int(m.get('n', 0))}" for f, s, m in runs)
+        donors, none = _DONORS[runs[0][2]["instructions"]]
         lines.append(f"*{name}*: the same model with each episode's instruction replaced by the instruction of "
-                     f"another path in the same house whose goal lies beyond the success radius of the episode's "
-                     f"(start, house and goal unchanged); episodes left out because their house has no such path: "
-                     f"{left}.")
+                     f"{donors} whose goal lies beyond the success radius of the episode's (start, house and goal "
+                     f"unchanged); episodes left out because {none}: {left}.")
     return "\n".join(lines)
+
+
+# the shuffled rows' donors and what an episode without one lacks, per instruction mode (instruction_shuffle)
+_DONORS = {"shuffled": ("another path in the same house", "their house has no such path"),
+           "same_start": ("another path from the same start viewpoint", "their start has no such path")}
 
 
 def format_ablation(title: str, first_column: str, rows: dict, split: str = "val_unseen") -> str:

@@ -175,7 +175,7 @@ def _eval_instructions(cfg) -> tuple[str, ...]:
     modes = tuple(cfg.eval.train_instructions)
     if "true" not in modes or any(m not in MODES for m in modes) or len(set(modes)) != len(modes):
         raise ConfigError(f"eval.train_instructions: {list(modes)}: expected 'true' and optionally 'shuffled' "
-                          f"(distinct), e.g. true,shuffled")
+                          f"and 'same_start' (distinct), e.g. true,shuffled")
     return modes
 
 
@@ -186,6 +186,10 @@ def _row_legend(cfg, policy: str, mode: str) -> str:
         return ("the same model, each episode's instruction replaced by one of another path of the same house whose "
                 "goal lies beyond the success radius of its own (the note above): a model that follows the "
                 "instruction loses SR here, a language-blind walking prior keeps it")
+    if mode == "same_start":
+        return ("the same model, each episode's instruction replaced by one of another path from the same start "
+                "viewpoint whose goal lies beyond the success radius (the note above): only the text differs, so "
+                "a language-blind policy scores its own row's SR on these episodes and a perfect follower 0")
     return {"model": "the trained model, argmax over its planner's choices, reading the episode's own instruction",
             "random": f"random waypoints (heading uniform, {e.random_min_distance:g} to {e.random_max_distance:g} m "
                       f"away; STOP with probability {e.random_stop_prob:g} per planning step), a lower bound",

@@ -249,10 +249,13 @@ for _name, _args, _expected in [
         ("split_unknown", ["--split", "val_unsen"], "--split 'val_unsen': expected comma-separated names"),
         ("max_episodes_negative", ["--max-episodes", "-1"], "--max-episodes must be >= 0, got -1"),
         ("instructions_unknown", ["--instructions", "false"],
-         "--instructions 'false': expected true, shuffled or both comma-separated (true,shuffled)"),
+         "--instructions 'false': expected comma-separated modes out of true, shuffled, same_start (e.g. "
+         "true,shuffled)"),
         ("instructions_empty_item", ["--instructions", "true,,shuffled"], "--instructions 'true,,shuffled': expected"),
         ("instructions_shuffled_baseline", ["--instructions", "true,shuffled"],
          "--instructions true,shuffled: shuffled instructions need --policy model"),
+        ("instructions_same_start_baseline", ["--instructions", "same_start"],
+         "--instructions same_start: shuffled instructions need --policy model"),
         ("model_without_checkpoint", ["--policy", "model"], "--checkpoint is required for --policy model")]:
     case(f"eval_{_name}", _expected)(lambda w, tmp, _a=_args: _eval(w, tmp, *_a))
 

@@ -143,6 +143,37 @@ def test_donors_end_beyond_the_success_radius():
     assert (0, 1) in traded or (1, 0) in traded
 
 
+def _shared_start_episodes():
+    """House S: paths 0 and 1 from start (0, 0) to goals 4 m apart, path 2 from (9, 0), two instructions each;
+    house T: paths 0 and 1 from one start, goals 1 m apart (within the success radius)."""
+    starts, ends = {0: (0.0, 0.0), 1: (0.0, 0.0), 2: (9.0, 0.0)}, {0: (4.0, 0.0), 1: (0.0, 4.0), 2: (9.0, 5.0)}
+    eps = [_host(_Ep(f"s{p}{k}", "S", f"S path {p} text {k}", np.array([starts[p], ends[p]])), ends[p])
+           for p in range(3) for k in range(2)]
+    t_ends = {0: (2.0, 0.0), 1: (3.0, 0.0)}
+    eps += [_host(_Ep(f"t{p}", "T", f"T path {p}", np.array([(0.0, 0.0), t_ends[p]])), t_ends[p]) for p in range(2)]
+    return eps
+
+
+def test_same_start_donors_start_where_the_episode_does():
+    """With from_same_start, the donor of every kept episode starts at its start viewpoint, ends beyond the success
+    radius and is another path; an episode whose start has no such path (S's path 2, T's goals 1 m apart) is
+    dropped; the plain shuffle of the same episodes keeps them and gives path 2 a donor from the other start."""
+    eps = _shared_start_episodes()
+    same = IS.shared_start(eps)
+    assert same[0, 2] and not same[0, 4] and not same[6, 0] and same[6, 7] and same.diagonal().all()
+    text = {e.instruction: e for e in eps}
+    for seed in range(6):
+        out, dropped = IS.shuffle_episodes(eps, seed, min_goal_distance=3.0, from_same_start=True)
+        assert sorted(dropped) == ["s20", "s21", "t0", "t1"]
+        by_id = {e.episode_id: e for e in eps}
+        for e in out:
+            own, donor = by_id[e.episode_id], text[e.instruction]
+            assert IS.start_key(donor) == IS.start_key(own) and IS.path_key(donor) != IS.path_key(own)
+        plain, plain_dropped = IS.shuffle_episodes(eps, seed, min_goal_distance=3.0)
+        assert plain_dropped == ["t0", "t1"]
+        assert {text[e.instruction].episode_id[1] for e in plain if e.episode_id[:2] == "s2"} <= {"0", "1"}
+
+
 def test_shuffle_episodes_swaps_only_the_text():
     eps = _episodes()
     out, dropped = IS.shuffle_episodes(eps, seed=0)
@@ -165,10 +196,14 @@ def test_parse_instructions():
     assert IS.parse_instructions("true") == ["true"]
     assert IS.parse_instructions("true,shuffled") == ["true", "shuffled"]
     assert IS.parse_instructions(" shuffled , shuffled") == ["shuffled"]
-    for bad in ("", "false", "true,,shuffled", "Shuffled"):
-        with pytest.raises(UserError, match=r"--instructions .*expected true, shuffled or both comma-separated"):
+    assert IS.parse_instructions("true,same_start,shuffled") == ["true", "same_start", "shuffled"]
+    for bad in ("", "false", "true,,shuffled", "Shuffled", "same-start"):
+        with pytest.raises(UserError, match=r"--instructions .*expected comma-separated modes out of true, "
+                                            r"shuffled, same_start"):
             IS.parse_instructions(bad)
     assert IS.file_tag(IS.row_name("P3Nav", "shuffled")) == "P3Nav-shuffled"
+    assert IS.row_name("P3Nav", "same_start") == "P3Nav, same-start instructions"
+    assert IS.file_tag(IS.row_name("P3Nav", "same_start")) == "P3Nav-same-start"
     assert IS.file_tag(IS.row_name("P3Nav", "true")) == "P3Nav" and IS.file_tag("random") == "random"
 
 
@@ -215,6 +250,26 @@ def test_evaluate_gives_both_rows_and_the_note(monkeypatch):
     assert "*P3Nav*" not in md and TB.shuffled_note({"P3Nav": res["P3Nav"]}) == ""
 
 
+def test_evaluate_gives_the_same_start_row_and_its_note(monkeypatch):
+    eps = _shared_start_episodes()
+    truth = {e.episode_id: e.instruction for e in eps}
+    monkeypatch.setattr(EV.R, "run_batches", _fake_rollout(truth))
+    prep = EV.Prepared(None, "val_unseen", 0, {"SynR2R-CE": eps}, None,
+                       SimpleNamespace(record=False, modules=False), None, None)
+    res, recs = EV.evaluate(CFG, None, "val_unseen", ("r2r",), ("model",), prepared=prep,
+                            instructions=("true", "shuffled", "same_start"))
+    assert list(res) == ["P3Nav", "P3Nav, shuffled instructions", "P3Nav, same-start instructions"]
+    same_m = res["P3Nav, same-start instructions"]["SynR2R-CE"]["val_unseen"]
+    assert same_m["n"] == 4 and same_m["dropped"] == 4 and same_m["sr"] == 0.0 and same_m["instructions"] == "same_start"
+    assert res["P3Nav, shuffled instructions"]["SynR2R-CE"]["val_unseen"]["n"] == 6      # the two draws differ
+    assert {r["episode_id"] for r in recs[("P3Nav, same-start instructions", "SynR2R-CE")]} == {"s00", "s01", "s10",
+                                                                                                "s11"}
+    md = TB.format_tables(res)
+    assert ("*P3Nav, same-start instructions*: the same model with each episode's instruction replaced by the "
+            "instruction of another path from the same start viewpoint whose goal") in md
+    assert "because their start has no such path: R2R-CE Validation Unseen 4 of 8." in md
+
+
 def test_shuffled_stats_file_says_so(tmp_path):
     recs = [{"episode_id": "1", "metrics": {"sr": 1.0, "ne": 0.5}}]
     EV.write_vlnce_metrics(tmp_path, "val_unseen_SynR2R-CE_P3Nav-shuffled", recs,
@@ -253,6 +308,9 @@ def test_trainer_table_has_the_shuffled_row_and_says_what_the_rows_are(monkeypat
     # the evaluation's mode is its own (CE families: continuous), not the fine-tuning's env.mode
     legend = T.table_legend(apply_overrides(CFG, ["env.mode=discrete"]), ("model",), ("true",))
     assert "fine-tuned in discrete mode" in legend and "in continuous mode" in legend
+    assert "only the text differs" in T._row_legend(CFG, "model", "same_start")
+    assert T._eval_instructions(apply_overrides(CFG, ["eval.train_instructions=true,same_start"])) == (
+        "true", "same_start")
     for bad in ("shuffled", "true,true", "true,mixed"):
         with pytest.raises(ConfigError, match="eval.train_instructions"):
             T._eval_instructions(apply_overrides(CFG, [f"eval.train_instructions={bad}"]))

@@ -36,8 +36,8 @@ class EvalConfig:
     train_baselines: tuple[str, ...] = ("random", "expert")
     # the trained model's rows at the end of a training run (experiments.instruction_shuffle): 'true' (its own
     # instructions) and 'shuffled' (each replaced by one of another path of the same house ending beyond the
-    # success radius of its goal, from `seed`), both through the one compiled rollout program; ("true",) for the
-    # model row alone
+    # success radius of its goal, from `seed`), both through the one compiled rollout program, and optionally
+    # 'same_start' (donors from the episode's start viewpoint only); ("true",) for the model row alone
     train_instructions: tuple[str, ...] = ("true", "shuffled")
     out_dir: str = "runs"                # evaluation outputs go to {out_dir}/{config name}/eval
     # picture strips (PNG + MP4, experiments.visualize) of the first N model episodes that the end-of-run
