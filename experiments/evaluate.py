@@ -223,8 +223,10 @@ def baseline_params(cfg):
 
 
 def load_params(cfg, checkpoint) -> tuple[Any, dict]:
-    """(params, checkpoint info) from a checkpoint file or directory (its latest); the model section of its
-    config must equal cfg.model (p3nav_jax.checkpoint raises naming every differing field)."""
+    """(params, checkpoint info {path, step, config, iterations_run}) from a checkpoint file or directory (its
+    latest); iterations_run: the iterations its phase ran when a time budget cut the phase (the checkpoint then
+    carries the phase end's name), else None. The model section of its config must equal cfg.model
+    (p3nav_jax.checkpoint raises naming every differing field)."""
     from p3nav_jax.checkpoint import intact_checkpoint_path, load_checkpoint
     from .configs import to_dict
     checkpoint = intact_checkpoint_path(checkpoint, f"--checkpoint {checkpoint}",
@@ -237,7 +239,9 @@ def load_params(cfg, checkpoint) -> tuple[Any, dict]:
         if diffs:
             raise CheckpointError(f"{ck['path']}: its waypoint predictor was built with other settings: "
                                   + "; ".join(diffs))
-    return ck["params"], {"path": ck["path"], "step": ck["step"], "config": ck["config"]}
+    ran = (ck.get("extra") or {}).get("iterations_run")
+    return ck["params"], {"path": ck["path"], "step": ck["step"], "config": ck["config"],
+                          "iterations_run": None if ran is None else int(ran)}
 
 
 # =============================================================================================== metrics

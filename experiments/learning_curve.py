@@ -7,7 +7,9 @@ Writes {run}/learning_curve.json ({"points": [{step, phase, elapsed_s, sr, sr_ci
 "split", "episodes", "houses", ...}) after each checkpoint (atomically, so a cut run keeps the points it has) and
 {run}/learning_curve.png (SR and shuffled SR, in %, against elapsed seconds). elapsed_s is the run's wall clock at
 the checkpoint's iteration as train.jsonl logged it (seconds since the run started: data loading and compiles
-included), the last logged record at or before the checkpoint's step. Keep the checkpoints with
+included), the last logged record at or before the checkpoint's step. A checkpoint that ends a phase cut by its
+time budget is named by the phase's planned end; its point says the iterations the phase really ran
+(`phase_iterations`, for every point: iterations of its phase up to the checkpoint). Keep the checkpoints with
 train.keep_checkpoints (and write them with train.ckpt_every) when the curve is wanted.
 """
 from __future__ import annotations
@@ -54,14 +56,19 @@ def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
     prep = prepared or E.prepare(cfg, split)
     out = {"config": cfg.name, "split": split, "family": "r2r", "points": []}
     for step, path in ckpts:
-        params, _ = E.load_params(cfg, path)
+        params, info = E.load_params(cfg, path)
         rec = _logged_at(records, step)
-        point = {"step": step, "phase": rec.get("phase", ""), "elapsed_s": rec["elapsed"], "checkpoint": path}
+        phase = rec.get("phase", "")
+        ran = info["iterations_run"]
+        start = cfg.train.pretrain_iters if phase == "finetune" else 0     # global numbering: fine-tuning from P
+        point = {"step": step, "phase": phase, "phase_iterations": max(step - start, 0) if ran is None else ran,
+                 "elapsed_s": rec["elapsed"], "checkpoint": path}
         point.update(curve_point(cfg, params, prep, split))
         out["points"].append(point)
         out["episodes"] = point["n"]
         atomic_write_json(run / "learning_curve.json", out, indent=1)
-        print(f"step {step:>7} ({point['phase']}, {point['elapsed_s']:.0f} s): SR {100 * point['sr']:.1f} "
+        print(f"step {step:>7} ({point['phase']} iteration {point['phase_iterations']}, "
+              f"{point['elapsed_s']:.0f} s): SR {100 * point['sr']:.1f} "
               f"[{100 * point['sr_ci'][0]:.1f}, {100 * point['sr_ci'][1]:.1f}]  shuffled "
               f"{100 * point['sr_shuffled']:.1f}  ({point['eval_seconds']:.1f} s)", flush=True)
     curve = [{"phase": "val", "step": p["elapsed_s"], "sr/true": 100 * p["sr"],

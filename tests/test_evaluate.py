@@ -659,14 +659,18 @@ def test_learning_curve_evaluates_every_checkpoint(runs, prep, params, tmp_path,
     logged wall clock at the checkpoint's step; a run without checkpoints is a one-line error."""
     from experiments import learning_curve as LC
     run = tmp_path / "run"
-    for step in (0, 5):
-        save_checkpoint(run / "checkpoints", step, params, {}, to_dict(CFG))
-    log = [{"step": s, "phase": "finetune", "elapsed": 100.0 + s} for s in (0, 2, 4, 6)]
+    P = CFG.train.pretrain_iters
+    save_checkpoint(run / "checkpoints", P, params, {}, to_dict(CFG))
+    save_checkpoint(run / "checkpoints", P + 5, params, {}, to_dict(CFG))
+    # the phase end's name after 3 iterations, as a time-budgeted phase writes it
+    save_checkpoint(run / "checkpoints", P + 40, params, {}, to_dict(CFG), extra={"iterations_run": 3})
+    log = [{"step": P + s, "phase": "finetune", "elapsed": 100.0 + s} for s in (0, 2, 4, 6)]
     (run / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
     out = LC.run_curve(CFG, run, SPLIT, prepared=prep)
     want = runs[("model", "SynR2R-CE")][0]["sr"]
-    assert [p["step"] for p in out["points"]] == [0, 5]
-    assert [p["elapsed_s"] for p in out["points"]] == [100.0, 104.0]
+    assert [p["step"] for p in out["points"]] == [P, P + 5, P + 40]
+    assert [p["phase_iterations"] for p in out["points"]] == [0, 5, 3]
+    assert [p["elapsed_s"] for p in out["points"]] == [100.0, 104.0, 106.0]
     assert all(p["sr"] == pytest.approx(want) and 0 <= p["sr_shuffled"] <= 1 for p in out["points"])
     assert json.loads((run / "learning_curve.json").read_text()) == json.loads(json.dumps(out))
     assert cv2.imread(str(run / "learning_curve.png")) is not None
