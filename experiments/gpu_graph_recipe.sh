@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 40's GPU recipe on the navigation graph: `paper_gpu_run.sh` with CONFIG=tiny-graph (the planner of `tiny`
 # learning the graph, no pretraining) at GPU scale, then the learning curve (every kept checkpoint on val_unseen,
-# true and shuffled instructions: experiments.learning_curve) and val_seen, within one 10-minute command.
+# true, shuffled and same-start instructions: experiments.learning_curve) and val_seen, within one 10-minute command.
 # Everything lands in $OUT: eval.md, learning_curve.png, val_seen.md and all.tar (logs, summary, train.jsonl,
 # the curve's JSON, the picture strip, the val_seen results), the tar rewritten after each stage, so a cut run
 # keeps what it finished.
@@ -40,7 +40,7 @@ S="$D --set env.mode=discrete --set env.agent.solver_iterations=2 $R"
 python3 -m experiments.learning_curve --config tiny-graph --run "$RUN" $S 2>&1 | drop_warp_noise | tee "$W/curve.log"
 pack
 python3 -m experiments.evaluate --config tiny-graph --checkpoint "$RUN/checkpoints" --split val_seen \
-  --family r2r --policy model,random,expert --instructions true,shuffled \
+  --family r2r --policy model,random,expert --instructions true,shuffled,same_start \
   --max-episodes "${VAL_SEEN_EPISODES:-256}" --out "$W/val_seen" $S 2>&1 | drop_warp_noise \
   | tee "$W/val_seen.log" | tail -30
 pack

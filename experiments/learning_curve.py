@@ -1,16 +1,18 @@
 """Validation SR against training wall time: every checkpoint of a run directory evaluated on one split, with its
-true and its shuffled instructions, through one compiled rollout program (the parameters are its argument).
+true, shuffled and same-start instructions, through one compiled rollout program (the parameters are its argument).
 
     python -m experiments.learning_curve --config NAME --run runs/NAME [--split val_unseen] [--set KEY=VALUE ...]
 
-Writes {run}/learning_curve.json ({"points": [{step, phase, elapsed_s, sr, sr_ci, spl, ne, sr_shuffled, ...}],
-"split", "episodes", "houses", ...}) after each checkpoint (atomically, so a cut run keeps the points it has) and
-{run}/learning_curve.png (SR and shuffled SR, in %, against elapsed seconds). elapsed_s is the run's wall clock at
-the checkpoint's iteration as train.jsonl logged it (seconds since the run started: data loading and compiles
+Writes {run}/learning_curve.json ({"points": [{step, phase, phase_iterations, elapsed_s, sr, sr_ci, spl, ne,
+sr_shuffled, sr_same_start, sr_true_same_start, ...}], "split", "episodes", ...}) after each checkpoint
+(atomically, so a cut run keeps the points it has) and {run}/learning_curve.png (SR, shuffled and same-start SR, in
+%, against elapsed seconds). Same-start: donors from the episode's own start (`instruction_shuffle`), with the true
+SR of those same episodes beside it in the JSON (None where the split has none). elapsed_s is the run's wall clock
+at the checkpoint's iteration as train.jsonl logged it (seconds since the run started: data loading and compiles
 included), the last logged record at or before the checkpoint's step. A checkpoint that ends a phase cut by its
-time budget is named by the phase's planned end; its point says the iterations the phase really ran
-(`phase_iterations`, for every point: iterations of its phase up to the checkpoint). Keep the checkpoints with
-train.keep_checkpoints (and write them with train.ckpt_every) when the curve is wanted.
+time budget is named by the phase's planned end; `phase_iterations` says the iterations its phase really ran up to
+the checkpoint. Keep the checkpoints with train.keep_checkpoints (and write them with train.ckpt_every) when the
+curve is wanted.
 """
 from __future__ import annotations
 
@@ -18,10 +20,13 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from envs_mjx.dataset import atomic_write_json
 from p3nav_jax.checkpoint import list_checkpoints
 
 from . import evaluate as E
+from . import instruction_shuffle as IS
 from .configs import add_config_arguments
 from .logging_utils import plot_curves, read_jsonl
 from .user_errors import UserError, check_input_path, cli_main
@@ -34,13 +39,32 @@ def _logged_at(records: list[dict], step: int) -> dict:
 
 
 def curve_point(cfg, params, prep, split: str) -> dict:
-    """SR, its interval, SPL and NE of the model with its true instructions, and SR with shuffled ones."""
-    rec = prep.spec.record
-    true, _ = E.evaluate_split(cfg, params, split, "r2r", prepared=prep, record=rec, instructions="true")
-    shuf, _ = E.evaluate_split(cfg, params, split, "r2r", prepared=prep, record=rec, instructions="shuffled")
-    return {"sr": true["sr"], "sr_ci": true["sr_ci"], "spl": true["spl"], "ne": true["ne"], "n": true["n"],
-            "sr_shuffled": shuf["sr"], "sr_shuffled_ci": shuf["sr_ci"], "n_shuffled": shuf["n"],
-            "dropped_shuffled": shuf["dropped"], "eval_seconds": true["seconds"] + shuf["seconds"]}
+    """SR, its interval, SPL and NE of the model with its true instructions; SR with shuffled ones; and SR with
+    same-start ones beside the true SR of the same episodes (`sr_same_start`, `sr_true_same_start`; None where no
+    episode of the split has a same-start donor)."""
+    modes = ("true", "shuffled", "same_start")
+    res, recs = E.evaluate(cfg, params, split, ("r2r",), ("model",), prepared=prep, record=prep.spec.record,
+                           instructions=modes)
+    rows = {m: IS.row_name("P3Nav", m) for m in modes}
+    (label, by_split), = res[rows["true"]].items()
+    true, shuf = by_split[split], res[rows["shuffled"]][label][split]
+    point = {"sr": true["sr"], "sr_ci": true["sr_ci"], "spl": true["spl"], "ne": true["ne"], "n": true["n"],
+             "sr_shuffled": shuf["sr"], "sr_shuffled_ci": shuf["sr_ci"], "n_shuffled": shuf["n"],
+             "dropped_shuffled": shuf["dropped"], "sr_same_start": None, "sr_true_same_start": None,
+             "n_same_start": 0, "eval_seconds": sum(res[r][label][split]["seconds"] for r in rows.values() if r in res)}
+    if rows["same_start"] in res:
+        same = res[rows["same_start"]][label][split]
+        ids = {r["episode_id"] for r in recs[(rows["same_start"], label)]}
+        own = [r["metrics"]["sr"] for r in recs[(rows["true"], label)] if r["episode_id"] in ids]
+        point.update(sr_same_start=same["sr"], sr_true_same_start=float(np.mean(own)), n_same_start=same["n"])
+    return point
+
+
+def _same_start_text(point: dict) -> str:
+    if point["sr_same_start"] is None:
+        return ""
+    return (f"  same-start {100 * point['sr_same_start']:.1f} (own {100 * point['sr_true_same_start']:.1f} "
+            f"on those {point['n_same_start']})")
 
 
 def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
@@ -70,12 +94,16 @@ def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
         print(f"step {step:>7} ({point['phase']} iteration {point['phase_iterations']}, "
               f"{point['elapsed_s']:.0f} s): SR {100 * point['sr']:.1f} "
               f"[{100 * point['sr_ci'][0]:.1f}, {100 * point['sr_ci'][1]:.1f}]  shuffled "
-              f"{100 * point['sr_shuffled']:.1f}  ({point['eval_seconds']:.1f} s)", flush=True)
+              f"{100 * point['sr_shuffled']:.1f}" + _same_start_text(point) + f"  ({point['eval_seconds']:.1f} s)",
+              flush=True)
     curve = [{"phase": "val", "step": p["elapsed_s"], "sr/true": 100 * p["sr"],
-              "sr/shuffled": 100 * p["sr_shuffled"]} for p in out["points"]]
+              "sr/shuffled": 100 * p["sr_shuffled"],
+              **({} if p["sr_same_start"] is None else {"sr/same_start": 100 * p["sr_same_start"]})}
+             for p in out["points"]]
+    keys = ["sr/true", "sr/shuffled"] + (["sr/same_start"] if any("sr/same_start" in c for c in curve) else [])
     plot_curves(curve, run / "learning_curve.png",
-                [(f"{split} SR (%): true and shuffled instructions", "val",
-                  ["sr/true", "sr/shuffled"])], x_title="seconds since the run started")
+                [(f"{split} SR (%): true, shuffled and same-start instructions", "val", keys)],
+                x_title="seconds since the run started")
     return out
 
 

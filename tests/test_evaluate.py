@@ -672,6 +672,12 @@ def test_learning_curve_evaluates_every_checkpoint(runs, prep, params, tmp_path,
     assert [p["phase_iterations"] for p in out["points"]] == [0, 5, 3]
     assert [p["elapsed_s"] for p in out["points"]] == [100.0, 104.0, 106.0]
     assert all(p["sr"] == pytest.approx(want) and 0 <= p["sr_shuffled"] <= 1 for p in out["points"])
+    # same-start: the donors of the episodes that have one; the own-instruction SR of exactly those episodes
+    kept, _ = EV._shuffled_episodes(CFG, prep, "SynR2R-CE", "same_start")
+    ids = {e.episode_id for e in kept}
+    own = np.mean([r["metrics"]["sr"] for r in runs[("model", "SynR2R-CE")][1] if r["episode_id"] in ids])
+    assert ids and all(p["n_same_start"] == len(ids) and 0 <= p["sr_same_start"] <= 1
+                       and p["sr_true_same_start"] == pytest.approx(own) for p in out["points"])
     assert json.loads((run / "learning_curve.json").read_text()) == json.loads(json.dumps(out))
     assert cv2.imread(str(run / "learning_curve.png")) is not None
     empty = tmp_path / "empty"
