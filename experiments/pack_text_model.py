@@ -9,8 +9,8 @@ reads the float16 weights into float32 arrays. The weights are rounded to float1
 about 5e-4 of each tensor's largest entry, printed), so sentence embeddings and the template-text map targets
 built with the copy differ slightly from those of the original; say so wherever results from it are reported.
 `--int8` also stores the word-embedding table (30,522 x 384, half of the model) as int8 with a float16 scale per
-row (`text.ROW_SCALE`; error at most half a step, 1/254 of the row's largest entry, printed separately): for a
-transfer where the float16 copy and the rest do not fit.
+row (`text.ROW_SCALE`; error at most half a step, 1/254 of the row's largest entry, printed separately): a copy
+three quarters the size of the float16 one.
 """
 from __future__ import annotations
 
