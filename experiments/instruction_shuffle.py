@@ -49,7 +49,6 @@ MODES = ("true", "shuffled", "same_start")
 PERMUTATION_TRIES = 16      # permutations drawn per house before per-episode draws (derangement_within_houses)
 SHUFFLED_SUFFIX = ", shuffled instructions"
 SUFFIXES = {"shuffled": SHUFFLED_SUFFIX, "same_start": ", same-start instructions"}   # row name per mode
-_TAGS = {"shuffled": "-shuffled", "same_start": "-same-start"}                       # file name per mode
 
 
 def parse_instructions(text: str) -> list[str]:
@@ -121,12 +120,17 @@ def path_key(ep) -> tuple:
     alone: its instruction names the target, whatever the start."""
     if ep.target_object >= 0:
         return ("target", int(ep.target_object))
-    return ("path", tuple(np.round(np.asarray(ep.ref_viewpoints, np.float64), 3).ravel().tolist()))
+    return ("path", tuple(_viewpoints_mm(ep).ravel().tolist()))
 
 
 def start_key(ep) -> tuple:
     """The start viewpoint of an episode (its first reference viewpoint, rounded to the millimetre)."""
-    return tuple(np.round(np.asarray(ep.ref_viewpoints, np.float64)[0], 3).ravel().tolist())
+    return tuple(_viewpoints_mm(ep)[0].tolist())
+
+
+def _viewpoints_mm(ep) -> np.ndarray:
+    """(V, 2 or 3) float64: the episode's reference viewpoints rounded to the millimetre (so keys compare exactly)."""
+    return np.round(np.asarray(ep.ref_viewpoints, np.float64), 3)
 
 
 def shared_start(episodes: list) -> np.ndarray:
@@ -191,5 +195,5 @@ def file_tag(row: str) -> str:
     'P3Nav-shuffled', 'P3Nav, same-start instructions' -> 'P3Nav-same-start'; other rows unchanged."""
     for mode, suffix in SUFFIXES.items():
         if row.endswith(suffix):
-            return row[:-len(suffix)] + _TAGS[mode]
+            return row[:-len(suffix)] + "-" + mode.replace("_", "-")
     return row

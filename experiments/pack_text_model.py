@@ -55,11 +55,12 @@ def pack(out_dir: str | Path, int8: bool = False) -> tuple[Path, float]:
             shutil.copy2(src / rel, pkg / "model" / rel)
     state = load_file(str(src / "model.safetensors"))
     half = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in state.items()}
-    err = max((float(np.abs(half[k].astype(np.float32) - v).max() / max(float(np.abs(v).max()), 1e-12))
-               for k, v in state.items() if v.dtype == np.float32), default=0.0)
     if int8:
         key = next(k for k in (_WORD_EMBEDDINGS, "bert." + _WORD_EMBEDDINGS) if k in state)
         half[key], half[key + text_lib.ROW_SCALE] = quantize_rows(state[key])
+    # over the tensors stored as float16 (the int8 table's error is bounded by its own step)
+    err = max((float(np.abs(half[k].astype(np.float32) - v).max() / max(float(np.abs(v).max()), 1e-12))
+               for k, v in state.items() if v.dtype == np.float32 and half[k].dtype == np.float16), default=0.0)
     save_file(half, str(pkg / "model" / "model.safetensors"))
     return pkg, err
 
