@@ -13,7 +13,7 @@ __all__ = ["PRETRAIN_TERMS", "FINETUNE_TERMS", "poison_array", "inject_nan"]
 
 INTERMEDIATE_TERMS = ("depth", "obj_cls", "obj_box", "map", "waypoint", "scene")
 PRETRAIN_TERMS = ("total", "intermediate") + INTERMEDIATE_TERMS + ("aux", "sap")
-FINETUNE_TERMS = ("total", "ce_teacher", "ce_student")
+FINETUNE_TERMS = ("total", "ce_teacher", "ce_student", "goal_dist")
 
 
 def poison_array(tcfg, phase: str) -> np.ndarray:

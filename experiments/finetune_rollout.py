@@ -9,6 +9,7 @@ Rollout of B episodes for up to T planning steps, one `lax.scan`:
     label  = expert_node(graph, geodesic field)                    online expert over the agent's own graph
     node   = label (teacher forcing) | sample(softmax(s_final))  (student forcing)
     loss  += CE(s_final, label) on the steps where the episode is still running
+    goal  += Huber(out.goal_dist, geodesic of every graph node to the goal)   (train.goal_dist_weight > 0)
     agent, out = model.act(agent, out, node)
     state  = agent_env.execute(env, state, hops of out.path)       walk (continuous) or teleport (discrete)
 
@@ -58,12 +59,14 @@ import jax.numpy as jnp
 
 from envs_mjx import agent_env
 from envs_mjx.env import EpisodeArrays, NavEnv
-from envs_mjx.expert import expert_node
+from envs_mjx.expert import expert_node, node_geodesics
 from p3nav_jax import model as model_lib
+from p3nav_jax.graph_memory import STOP
 from p3nav_jax.layers import cast_kernels
+from p3nav_jax.planner_gmc import GOAL_DIST_CLIP, GOAL_DIST_UNIT
 from .train_waypoints import external_source
 
-__all__ = ["node_ce", "RolloutOut", "finetune_rollout", "scan_steps", "pool_reset_keys"]
+__all__ = ["node_ce", "goal_dist_loss", "RolloutOut", "finetune_rollout", "scan_steps", "pool_reset_keys"]
 
 
 def node_ce(s_final: jax.Array, label: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -76,9 +79,22 @@ def node_ce(s_final: jax.Array, label: jax.Array) -> tuple[jax.Array, jax.Array]
     return jnp.where(ok, ce, 0.0), ok
 
 
+def goal_dist_loss(pred: jax.Array, graph, episode: EpisodeArrays) -> jax.Array:
+    """Per-row mean Huber loss (delta 1) of the goal-distance head's prediction pred (B, N) (GOAL_DIST_UNIT)
+    against each graph node's geodesic distance to the goal (clipped at GOAL_DIST_CLIP), over the valid nodes but
+    STOP -> (B,); 0 for a row without such a node. graph: the batched GraphMemory the prediction was made on."""
+    graph = jax.lax.stop_gradient(graph)
+    target = jnp.minimum(node_geodesics(graph, episode), GOAL_DIST_CLIP) / GOAL_DIST_UNIT
+    on = graph.valid.astype(bool) & (jnp.arange(pred.shape[-1]) != STOP)[None]
+    err = jnp.abs(pred - target)
+    huber = jnp.where(err < 1.0, 0.5 * err ** 2, err - 0.5)
+    return jnp.where(on, huber, 0.0).sum(-1) / jnp.maximum(on.sum(-1), 1)
+
+
 class RolloutOut(NamedTuple):
     """Per step t and slot b (T, B); per pooled episode (P,) = (B * (1 + R),), slot-major (module docstring)."""
     ce: jax.Array             # (T, B) per-step CE (0 where not counted)
+    goal: jax.Array           # (T, B) per-step goal-distance loss (0 where not counted or goal_dist_weight is 0)
     counted: jax.Array        # (T, B) bool: the episode was running and the expert's label was choosable
     active: jax.Array         # (T, B) bool: the slot's episode was running at the step's start
     label: jax.Array          # (T, B) expert node
@@ -195,6 +211,8 @@ def finetune_rollout(trained_params, frozen_params, episode: EpisodeArrays, toke
         node = jnp.where(teacher, label, sampled)
         ce, ok = node_ce(s_final, label)
         counted = active & ok
+        goal = goal_dist_loss(out.scores.goal_dist, agent.graph, ep) if tcfg.goal_dist_weight > 0 else \
+            jnp.zeros_like(ce)
         choices = out.scores.allowed.sum(-1).astype(jnp.int32)
         agent, out = model_lib.act(agent, out, node)
         hops, hop_mask = agent_env.decision_hops(out.path, out.stop, agent.graph.pos, tcfg.max_hops)
@@ -216,19 +234,19 @@ def finetune_rollout(trained_params, frozen_params, episode: EpisodeArrays, toke
             agent = agent_env.select_rows(refill, fresh, agent)
             t_ep = jnp.where(refill, 0, t_ep)
         rec = (scored, finished, *fin)
-        return (state, agent, q, t_ep, rec), (jnp.where(counted, ce, 0.0), counted, active, label, node, choices,
-                                              queue)
+        return (state, agent, q, t_ep, rec), (jnp.where(counted, ce, 0.0), jnp.where(counted, goal, 0.0), counted,
+                                              active, label, node, choices, queue)
 
     no = jnp.zeros((b, q_n), bool)
     rec = (no, no, jnp.full((b, q_n), jnp.nan, jnp.float32), no, jnp.zeros((b, q_n), jnp.int32))
     zero = jnp.zeros((b,), jnp.int32)
     keys = jax.random.split(k_loop, scan_steps(tcfg))
     carry = (_pick(starts, zero), fresh, zero, zero, rec)
-    (state, _, q, _, rec), (ce, counted, active, label, node, choices, queue) = jax.lax.scan(body, carry, keys)
+    (state, _, q, _, rec), (ce, goal, counted, active, label, node, choices, queue) = jax.lax.scan(body, carry, keys)
     scored, finished, *fin = rec
     # each slot's current episode: its finals at the scan's end (R = 0: every episode's, as before refilling)
     geo, stopped, low = record_finals(fin, q, jnp.take_along_axis(scored, q[:, None], 1)[:, 0], state)
     flat = lambda a: a.reshape(b * q_n)
-    return RolloutOut(ce=ce, counted=counted, active=active, label=label, node=node, choices=choices,
+    return RolloutOut(ce=ce, goal=goal, counted=counted, active=active, label=label, node=node, choices=choices,
                       final_geodesic=flat(geo), stopped=flat(stopped), low_level_steps=flat(low), queue=queue,
                       scored=flat(scored), finished=flat(finished))

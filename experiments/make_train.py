@@ -481,6 +481,9 @@ def make_train(cfg, *, mesh=None, text_params=None) -> TrainFns:
             rows = slice(i * b, (i + 1) * b)
             terms[f"ce_{g}"] = out.ce[:, rows].sum() / jnp.maximum(out.counted[:, rows].sum(), 1)
         terms["total"] = sum((tw if g == "teacher" else sw) * terms[f"ce_{g}"] for g in groups)
+        if tcfg.goal_dist_weight > 0:       # both groups' counted steps alike
+            terms["goal_dist"] = out.goal.sum() / jnp.maximum(out.counted.sum(), 1)
+            terms["total"] = terms["total"] + tcfg.goal_dist_weight * terms["goal_dist"]
         last = slice((rep - 1) * b * queue, None)           # the last group's pooled episodes
         scored = out.scored[last]
         n_scored = jnp.maximum(scored.sum(), 1)

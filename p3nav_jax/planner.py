@@ -33,7 +33,7 @@ from .fusion import fuse_global, fuse_local, fusion_init, fusion_weights, local_
 from .graph_memory import GraphMemory, target_mask
 from .geometry import xy_to_cell
 from .layers import Params, dense, dense_init, init_program, layer_norm, layer_norm_init, mlp, mlp_init, split_key
-from .planner_gmc import gmc, gmc_init
+from .planner_gmc import gmc_init, gmc_logits, gmc_nodes, goal_distance
 from .planner_isg import isg, isg_init
 from .planner_pfe import centre_cell, local_range, pfe, pfe_init
 from .target_encoding import HEATMAP_PEAK, encode_boxes
@@ -66,6 +66,9 @@ class PlannerScores(NamedTuple):
     # (B, N, L) GMC's last graph layer's cross-attention from each node over the instruction tokens, averaged over
     # the heads (rows: distributions over the unmasked tokens, 0 on padding); None unless asked for (text_attn)
     text_attn: jax.Array | None = None
+    # (B, N) predicted geodesic distance of each node to the goal, in planner_gmc.GOAL_DIST_UNIT metres (GMC's
+    # auxiliary head; fine-tuning's train.goal_dist_weight target)
+    goal_dist: jax.Array | None = None
 
 
 def embedding_dim(cfg: ModelConfig) -> int:
@@ -157,8 +160,9 @@ def planner_scores(params: Params, inputs: PlannerInputs, graph: GraphMemory, ca
                        inputs.cand_pos, cfg, key=ks[0], train=train)
     s_pfe = pfe(params["pfe"], inputs.map, inputs.scene, text, text_mask, inputs.cand_pos, inputs.cand_mask, cfg,
                 key=ks[1], train=train)
-    s_gmc, attn = gmc(params["gmc"], graph, pose, text, text_mask, cfg, key=ks[2], train=train, text_attn=True) \
-        if text_attn else (gmc(params["gmc"], graph, pose, text, text_mask, cfg, key=ks[2], train=train), None)
+    g_nodes, attn = gmc_nodes(params["gmc"], graph, pose, text, text_mask, cfg, key=ks[2], train=train,
+                              text_attn=text_attn)
+    s_gmc = gmc_logits(params["gmc"], g_nodes)
     s_local = fuse_local(params["fusion"], s_isg, s_pfe)
     local_ok = jnp.concatenate([jnp.ones_like(inputs.cand_mask[:, :1]), inputs.cand_mask], 1)
     nodes = local_to_nodes(s_local, cand_node, inputs.cand_mask, graph.visited, graph.cur)
@@ -167,7 +171,7 @@ def planner_scores(params: Params, inputs: PlannerInputs, graph: GraphMemory, ca
     alpha, beta = fusion_weights(params["fusion"])
     return PlannerScores(isg_cells=cells, s_isg=s_isg, s_pfe=s_pfe, s_local=mask_scores(s_local, local_ok),
                          s_gmc=s_gmc, local_nodes=nodes, s_final=s_final, allowed=allowed, alpha=alpha, beta=beta,
-                         text_attn=attn)
+                         text_attn=attn, goal_dist=goal_distance(params["gmc"], g_nodes))
 
 
 __all__ = ["PlannerInputs", "PlannerScores", "embedding_dim", "planner_init", "project_text", "planner_inputs",

@@ -13,6 +13,11 @@ Following BSG / BEVBert / DUET's global map encoder (docs/reference.md "BEVBert 
   column have distance 0 as in DUET), then FFN. `gmc_layers` layers.
 - MLP to one logit per node (B, N). Visited and invalid nodes are masked as targets by the fusion, not here;
   they remain keys of the self-attention (context), as in DUET.
+- A second MLP on the same node states predicts each node's geodesic distance to the goal, in units of
+  GOAL_DIST_UNIT metres (`goal_distance`; not in the paper). It is an auxiliary target of fine-tuning
+  (train.goal_dist_weight): at every step every node of the graph needs the goal, which in a house where several
+  goals share a start only the instruction tells, so the text is needed densely, not only at the steps where two
+  routes part (issue 40: the action loss alone left the planner language-blind).
 """
 from __future__ import annotations
 
@@ -27,6 +32,8 @@ from .layers import (Params, dense, dense_init, embedding, embedding_init, init_
 from .planner_pfe import graph_layer, graph_layer_init
 
 NODE_STOP, NODE_VISITED, NODE_GHOST = 0, 1, 2
+GOAL_DIST_UNIT = 5.0       # metres per unit of the goal-distance head's output (targets clipped at GOAL_DIST_CLIP)
+GOAL_DIST_CLIP = 20.0
 
 
 @init_program(static_argnames=("cfg", "emb_dim"))
@@ -38,7 +45,9 @@ def gmc_init(key, cfg: ModelConfig, emb_dim: int) -> Params:
             "type": embedding_init(kt, 3, c), "step": embedding_init(kst, cfg.planner_max_steps + 1, c),
             "pos_mlp": mlp_init(kp, (4, c, c)), "ln_in": layer_norm_init(c), "dist_bias": dense_init(kd, 1, 1),
             "layers": {f"l{i}": graph_layer_init(layer_keys[i], cfg) for i in range(cfg.gmc_layers)},
-            "head": mlp_init(kh, (c, c, 1))}
+            "head": mlp_init(kh, (c, c, 1)),
+            # its own fold of the key, so the other modules' initialisation is the one before the head existed
+            "goal_head": mlp_init(jax.random.fold_in(key, 1), (c, c, 1))}
 
 
 def node_inputs(params: Params, graph: GraphMemory, pose: jax.Array, cfg: ModelConfig) -> jax.Array:
@@ -68,11 +77,11 @@ def distance_bias(params: Params, graph: GraphMemory, cfg: ModelConfig) -> jax.A
     return dense(params["dist_bias"], d[..., None])[..., 0][:, None]
 
 
-def gmc(params: Params, graph: GraphMemory, pose: jax.Array, text: jax.Array, text_mask: jax.Array,
-        cfg: ModelConfig, *, key=None, train: bool = False, text_attn: bool = False):
-    """Batched graph, poses (B, 3), T (B, L, C) projected + mask (B, L) -> s_gmc (B, N) raw logits; with text_attn
-    (and gmc_layers >= 1), (s_gmc, the LAST graph layer's text cross-attention weights averaged over the heads
-    (B, N, L): per node a distribution over the unmasked instruction tokens, 0 on padding), s_gmc unchanged."""
+def gmc_nodes(params: Params, graph: GraphMemory, pose: jax.Array, text: jax.Array, text_mask: jax.Array,
+              cfg: ModelConfig, *, key=None, train: bool = False, text_attn: bool = False):
+    """Batched graph, poses (B, 3), T (B, L, C) projected + mask (B, L) -> (node states after the graph layers
+    (B, N, C), the LAST layer's text cross-attention weights averaged over the heads (B, N, L) with text_attn and
+    gmc_layers >= 1, else None): per node a distribution over the unmasked instruction tokens, 0 on padding)."""
     x = node_inputs(params, graph, pose, cfg)
     bias = distance_bias(params, graph, cfg)
     keys = split_key(key, 5 * max(cfg.gmc_layers, 1))
@@ -81,8 +90,24 @@ def gmc(params: Params, graph: GraphMemory, pose: jax.Array, text: jax.Array, te
     if text_attn and per_layer:
         layer = lambda p, x: graph_layer(p[0], x, graph.valid, bias, text, tmask, cfg, p[1], train, text_attn=True)
         x, attn = scan_layers_aux(layer, per_layer, x)
-        return mlp(params["head"], x)[..., 0], attn[-1]
+        return x, attn[-1]
     layer = lambda p, x: graph_layer(p[0], x, graph.valid, bias, text, tmask, cfg, p[1], train)
-    x = scan_layers(layer, per_layer, x)
-    s = mlp(params["head"], x)[..., 0]
-    return (s, None) if text_attn else s
+    return scan_layers(layer, per_layer, x), None
+
+
+def gmc_logits(params: Params, nodes: jax.Array) -> jax.Array:
+    """Node states (B, N, C) -> s_gmc (B, N) raw logits."""
+    return mlp(params["head"], nodes)[..., 0]
+
+
+def goal_distance(params: Params, nodes: jax.Array) -> jax.Array:
+    """Node states (B, N, C) -> predicted geodesic distance of each node to the goal (B, N), in GOAL_DIST_UNIT."""
+    return mlp(params["goal_head"], nodes)[..., 0]
+
+
+def gmc(params: Params, graph: GraphMemory, pose: jax.Array, text: jax.Array, text_mask: jax.Array,
+        cfg: ModelConfig, *, key=None, train: bool = False, text_attn: bool = False):
+    """s_gmc (B, N) raw logits (`gmc_nodes`' arguments); with text_attn, (s_gmc, its attention weights or None)."""
+    x, attn = gmc_nodes(params, graph, pose, text, text_mask, cfg, key=key, train=train, text_attn=text_attn)
+    s = gmc_logits(params, x)
+    return (s, attn) if text_attn else s

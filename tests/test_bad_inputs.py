@@ -155,6 +155,7 @@ for _name, _set, _expected in [
         ("val_paths_zero", "data.r2r_paths_val_seen=0", "'data.r2r_paths_val_seen' must be >= 1"),
         ("pose_jitter_negative", "train.pose_jitter_m=-0.5", "'train.pose_jitter_m' must be >= 0.0, got -0.5"),
         ("heading_jitter_above_180", "train.heading_jitter_deg=270", "'train.heading_jitter_deg' must be in [0, 180]"),
+        ("goal_dist_weight_negative", "train.goal_dist_weight=-1", "'train.goal_dist_weight' must be >= 0.0"),
         ("goals_per_start_zero", "data.r2r_goals_per_start=0", "'data.r2r_goals_per_start' must be >= 1, got 0"),
         ("b1_above_one", "optim.b1=1.5", "'optim.b1' must be in [0, 1)"),
         ("stop_prob_above_one", "eval.random_stop_prob=2", "'eval.random_stop_prob' must be in [0, 1]"),

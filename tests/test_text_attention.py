@@ -37,7 +37,7 @@ def test_planner_text_attention_is_a_distribution_and_changes_no_score(setup):
     assert off.text_attn is None and on.text_attn.shape == (B, s["graph"].valid.shape[-1], s["text"].mask.shape[1])
     assert not np.asarray(s["text"].mask).all()                        # the fixture pads its second instruction
     _check_distribution(on.text_attn, s["text"].mask)
-    for f in off._fields[:-1]:
+    for f in (f for f in off._fields if f != "text_attn"):
         np.testing.assert_array_equal(np.asarray(getattr(on, f)), np.asarray(getattr(off, f)), err_msg=f)
 
 

@@ -51,6 +51,7 @@ RULES: dict[str, _Rule] = {
     "train.task_mlm": _at_least(0.0), "train.task_sap": _at_least(0.0), "train.task_og": _at_least(0.0),
     "train.w_intermediate": _at_least(0.0), "train.w_mlm": _at_least(0.0), "train.w_sap": _at_least(0.0),
     "train.w_og": _at_least(0.0), "train.teacher_weight": _at_least(0.0), "train.student_weight": _at_least(0.0),
+    "train.goal_dist_weight": _at_least(0.0),
     "train.expert_stop_radius": _at_least(0.0), "train.pretrain_seconds": _at_least(0.0),
     "train.finetune_seconds": _at_least(0.0), "train.pose_jitter_m": _at_least(0.0),
     "train.heading_jitter_deg": ((lambda v: 0.0 <= v <= 180.0), "in [0, 180]"),

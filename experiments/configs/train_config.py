@@ -64,6 +64,10 @@ class TrainConfig:
                                          # (0: finetune_max_steps, the one-episode rollout's length)
     teacher_weight: float = 0.2          # BEVBert / DUET DAgger: teacher-forced rollout loss weight
     student_weight: float = 1.0          # sampled rollout with online expert labels
+    # Auxiliary loss weight (not the paper's): GMC's goal-distance head (planner_gmc.goal_distance) regresses every
+    # graph node's geodesic distance to the goal at every counted step (Huber, targets clipped at
+    # planner_gmc.GOAL_DIST_CLIP, in GOAL_DIST_UNIT), both rollout groups; 0 builds none of it
+    goal_dist_weight: float = 0.0
     expert_stop_radius: float = 1.5      # the expert says STOP within this geodesic distance of the goal
     max_hops: int = 8                    # graph hops executed per planning step (continuous and discrete)
     remat: bool = True                   # jax.checkpoint around every planning step (memory bound)
