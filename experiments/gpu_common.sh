@@ -10,6 +10,10 @@
 #                in LOG; prints the elapsed time (from $T0), or the log's tail and fails.
 #   drop_warp_noise: a filter for logs: MJX prints a line per process on failing to import the optional warp
 #                backend, which nothing here uses.
+#   graph_recipe_sets: the --set overrides of issue 40's graph recipe on top of tiny-graph (gpu_graph_recipe.sh,
+#                gpu_family_recipe.sh): batch $BATCH (64), the whole split evaluated, checkpoints every
+#                $CKPT_EVERY (300) iterations, dropout 0.1 and the text encoder fine-tuned with the planner (no
+#                pretraining, so fine-tuning is the only place it learns), then $SETS.
 gpu_install() {
   # a CPU try runs in the project's virtual environment, whose python3 has the packages
   if [ -n "${NO_INSTALL:-}" ] && [ -x .venv/bin/python3 ]; then export PATH=$PWD/.venv/bin:$PATH; fi
@@ -32,4 +36,10 @@ gpu_build_data() {
     | drop_warp_noise > "$log"
   [ "${PIPESTATUS[0]}" = 0 ] || { tail -20 "$log"; return 1; }
   echo "data built at $(( $(date +%s) - T0 )) s"
+}
+graph_recipe_sets() {
+  local b=${BATCH:-64}
+  echo "--set train.finetune_batch=$b --set eval.max_episodes=0 --set eval.batch_size=$b" \
+    "--set train.ckpt_every=${CKPT_EVERY:-300} --set train.keep_checkpoints=20 --set train.log_every=25" \
+    "--set train.finetune_modules=planner,text --set model.dropout=0.1 ${SETS:-}"
 }

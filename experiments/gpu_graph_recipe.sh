@@ -10,17 +10,16 @@
 #   LIMIT (430: the training script's budget, data build included; the curve and val_seen take ~220 s more);
 #   PRETRAIN_ITERS (0: none, as tiny-graph), PRETRAIN_S (60): pretraining before fine-tuning (paper_gpu_run.sh's);
 #   SETS: more --set overrides after the recipe's own. NO_INSTALL=1 tries it on a CPU.
-# The recipe's own overrides: dropout 0.1 and the text encoder fine-tuned with the planner (no pretraining here,
-# so fine-tuning is the only place it learns). H100 figures: experiments/results/2026-12-22_h100_tiny-graph.
+# The recipe's own overrides: gpu_common.sh's graph_recipe_sets. Figures: experiments/results/
+# 2026-12-22_h100_tiny-graph, 2026-12-24_h200_tiny-graph.
 set -u
 T0=$(date +%s)
 OUT=${OUT:-/tmp/out}
 W=/tmp/recipe_out
 RUN=$PWD/runs/gpu_tiny-graph
 rm -rf "$W" "$RUN"; mkdir -p "$W" "$OUT"     # a new run each time (the settings may differ)
-R="--set train.finetune_batch=${BATCH:-64} --set eval.max_episodes=0 --set eval.batch_size=${BATCH:-64}"
-R="$R --set train.ckpt_every=${CKPT_EVERY:-300} --set train.keep_checkpoints=20 --set train.log_every=25"
-R="$R --set train.finetune_modules=planner,text --set model.dropout=0.1 ${SETS:-}"
+. "$(dirname "$0")/gpu_common.sh"
+R=$(graph_recipe_sets)
 pack() {
   cp "$RUN/eval.md" "$OUT/" 2>/dev/null; cp "$RUN/learning_curve.png" "$OUT/" 2>/dev/null
   cp "$W/val_seen/tables.md" "$OUT/val_seen.md" 2>/dev/null
@@ -31,7 +30,6 @@ CONFIG=tiny-graph PRETRAIN_ITERS=${PRETRAIN_ITERS:-0} PRETRAIN_S=${PRETRAIN_S:-6
   TRAIN_HOUSES=${TRAIN_HOUSES:-400} VAL_HOUSES=${VAL_HOUSES:-12} BASELINES=random,expert LIMIT=${LIMIT:-430} \
   OUT=$W SETS="$R" bash "$(dirname "$0")/paper_gpu_run.sh"
 pack
-. "$(dirname "$0")/gpu_common.sh"
 NO_INSTALL=1 gpu_install >/dev/null      # the import path (the wheels were installed above)
 gpu_xla_env
 D="--set data.train_houses=${TRAIN_HOUSES:-400} --set data.val_unseen_houses=${VAL_HOUSES:-12}"

@@ -16,6 +16,7 @@
 #   LIMIT (s, default 560): wall budget of the whole script; the trainer gets what the data build leaves, and
 #          the copy to $OUT runs after it (keep LIMIT some 20 s under any outer timeout).
 #   CONFIG (paper), NO_INSTALL (unset): for trying the script on a CPU (CONFIG=tiny NO_INSTALL=1).
+#   RUN_NAME (gpu_$CONFIG): the run folder under runs/ (another name: a run apart from the preset's).
 #   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES (16, 2).
 #   PRETRAIN_ITERS (default 5000): 0 skips pretraining and its compile (the model is fine-tuned from its
 #          initialisation: for a LIMIT too short for both compiles; say so beside its figures).
@@ -51,7 +52,7 @@ gpu_install || exit 1
 D="--set data.train_houses=${TRAIN_HOUSES:-16} --set data.val_unseen_houses=${VAL_HOUSES:-2} --set data.test_unseen_houses=1"
 gpu_build_data "$OUT/build.log" $D ${SETS:-} || exit 1
 gpu_xla_env
-RUN=$PWD/runs/gpu_$CONFIG
+RUN=$PWD/runs/${RUN_NAME:-gpu_$CONFIG}
 RESUME=
 if [ -f "$RUN/run.json" ]; then RESUME=--resume; echo "continuing $RUN (left by an earlier run)"; fi
 REM=$(( LIMIT - ($(date +%s) - T0) ))
