@@ -140,7 +140,9 @@ class DataConfig:
     # stopping at either succeeded for both and the instruction was not needed to fit the data. At least the
     # success radius (env.success_distance, 3 m): stopping at one goal never succeeds for the other. 6 m (no point
     # within 3 m of both) left only 18 of 88 tiny paths in shared-start groups (3 m: 68; 12 houses, 8 paths
-    # each). A start with no goal that far keeps the one it has. 0 is the sampling without the limit, draw for draw.
+    # each), and in `make train`'s preset it left the planner as language-blind as 3 m (experiments/results/
+    # 2026-12-24_cpu_tiny_graph). A start with no goal that far keeps the one it has. 0 is the sampling without the
+    # limit, draw for draw.
     goal_separation: float = 3.0
     r2r_min_hops: int = 4               # 5-7 viewpoints: genuine R2R-CE reference paths have 4-7, mostly 5-7
     r2r_max_hops: int = 6

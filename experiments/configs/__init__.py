@@ -152,7 +152,11 @@ def tiny_graph() -> Config:
     36 houses gave SR 40.9 after 150 iterations and 46.6 after 300. With the goals of a start 3 m apart
     (data.goal_separation) and the shuffled row's donors ending beyond the success radius: SR 42.0 [31.8, 52.3],
     shuffled instructions 34.1, random waypoints 5.7; the planner does not yet follow the instruction, not even on
-    its training episodes (SR 40.8, shuffled 46.7 on 120 of them)."""
+    its training episodes (SR 40.8, shuffled 46.7 on 120 of them). Since the goal-distance head joined the
+    parameter tree (unused at its default weight 0) the same run gives 46.6 [36.4, 56.8] / 36.4 (2026-12-24): the
+    logged losses agree to 1e-6 up to iteration 19 and drift apart from iteration 39, float rounding of the changed
+    program (presumably the extra leaf in tree-wide sums such as the gradient norm): a measure of how far one
+    300-iteration run lies from another."""
     return derive(tiny(), "tiny-graph", env=dict(mode="discrete", candidates="graph"),
                   data=dict(train_houses=36, r2r_paths_train=8, val_unseen_houses=4, r2r_paths_unseen=16,
                             test_unseen_houses=2),
