@@ -35,7 +35,7 @@ from .scene_types import Scene, slot_limit_mask, slot_types, slot_usage
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 _FAR = 1.0e6
-DISCRETE_SAME = 0.5     # metres: a discrete hop this close to the current viewpoint stays (graph merge radius)
+DISCRETE_SAME = 0.5     # metres: a discrete hop this close to, and nearest to, the current viewpoint stays (merge radius)
 
 
 class EpisodeArrays(NamedTuple):
@@ -391,10 +391,12 @@ class NavEnv:
     def teleport_hops(self, state: State, hops_xy: jax.Array, hop_mask: jax.Array, viewpoints: jax.Array,
                       vp_mask: jax.Array, adjacency: jax.Array):
         """Discrete mode: teleport hop by hop along navigation-graph edges, as a discrete simulator offers only
-        the navigable neighbours: a hop to (within DISCRETE_SAME of) the viewpoint the agent stands on is a no-op,
-        any other hop moves to the neighbour of the current viewpoint nearest to the hop position (facing along
-        the move). hops_xy (H, 2), hop_mask (H,); the house's viewpoints (V, 2), vp_mask (V,), adjacency (V, V).
-        -> (state, consumed () hops executed, i.e. masked in and before the episode's end)."""
+        the navigable neighbours: a hop that snaps to the viewpoint the agent stands on (that viewpoint is both
+        the nearest to the hop and within DISCRETE_SAME of it) is a no-op, any other hop moves to the neighbour of
+        the current viewpoint nearest to the hop position (facing along the move). Snapping, not the radius
+        alone, decides a stay because a house's graph can hold two viewpoints closer than DISCRETE_SAME: a hop
+        onto the other one is a move. hops_xy (H, 2), hop_mask (H,); the house's viewpoints (V, 2), vp_mask (V,),
+        adjacency (V, V). -> (state, consumed () hops executed, i.e. masked in and before the episode's end)."""
         hops_xy = jnp.asarray(hops_xy, jnp.float32)
         others = jnp.arange(viewpoints.shape[0])
 
@@ -405,7 +407,8 @@ class NavEnv:
             d = jnp.linalg.norm(viewpoints - hops_xy[i], axis=-1)
             xy = viewpoints[jnp.argmin(jnp.where(nb, d, jnp.inf))]
             on = hop_mask[i] & ~s.done
-            go = on & (d[cur] > DISCRETE_SAME) & nb.any()
+            stay = (d[cur] <= DISCRETE_SAME) & (jnp.argmin(jnp.where(vp_mask, d, jnp.inf)) == cur)
+            go = on & ~stay & nb.any()
             delta = xy - s.pose[:2]
             moved = self.teleport(s, xy, jnp.arctan2(delta[1], delta[0]))
             s = jax.tree_util.tree_map(lambda new, old: jnp.where(go, new, old), moved, s)
