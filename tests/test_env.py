@@ -440,18 +440,17 @@ def test_teleport_and_observe(env, houses, episodes, fns):
     assert np.all(np.isin(inst, valid_obj))
 
 
-def test_teleport_hops_tells_close_viewpoints_apart(episodes):
+def test_teleport_hops_tells_close_viewpoints_apart(env, episodes, fns):
     """A graph whose viewpoints 0 and 1 are 0.3 m apart (closer than DISCRETE_SAME; generated houses hold such
     pairs): the hop onto viewpoint 1 is a move, not a stay, so the reference hops [1, 2] end on viewpoint 2; a
     hop 0.3 m from viewpoint 0 on its far side snaps to 0 and stays; masked hops are not executed."""
-    env = NavEnv(CFG)
-    s = env.reset(jax.random.PRNGKey(0), _one(episodes, 0))
+    s = fns["reset"](jax.random.PRNGKey(0), _one(episodes, 0))
     p0 = np.asarray(s.pose[:2], np.float64)
     vps = jnp.asarray(p0 + np.array([[0.0, 0.0], [0.3, 0.0], [1.8, 0.0], [0.0, 9.0]]), jnp.float32)
     vp_mask = jnp.array([True, True, True, False])
     adj = jnp.asarray(np.array([[0, 1, 0, 0], [1, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 0]], bool))
     hops = lambda *rows: jnp.asarray(p0 + np.array(rows), jnp.float32)
-    run = jax.jit(env.teleport_hops)
+    run = cheap_jit(env.teleport_hops)
 
     s2, consumed = run(s, hops([0.3, 0.0], [1.8, 0.0]), jnp.array([True, True]), vps, vp_mask, adj)
     np.testing.assert_allclose(np.asarray(s2.pose[:2]), np.asarray(vps[2]), atol=1e-5)

@@ -8,14 +8,16 @@
    compiled in this process on the same inputs): bit-for-bit.
 3. A negative train.finetune_refills stops in `get_config` with one line naming the key.
 4. Busy-ness: with R = 2 the fraction of active slot-steps over the same scan length is higher than with R = 0 on
-   the same first episodes (sampled rollouts of the untrained policy, under a rollout key where it stops early).
+   the same first episodes (sampled rollouts of the untrained policy, under a rollout key where it stops early;
+   the R = 2 rollout is test 1's program, read over its first finetune_max_steps steps).
 5. `bench_train --refills` parses its values and refuses negative ones naming the flag.
 6. train.finetune_modules: with 'text' among the trained modules the rollout's CE carries a gradient into the text
    encoder (finite, not all zero) and the rollout itself is unchanged; an invalid module list is a one-line error.
 
 Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run)
-and finetune_max_steps 2 keep each of the four rollout programs small (forward only, XLA's cheap code generation),
-and each is traced and compiled once however often it runs (`_program`); the gradient is the fifth program.
+and finetune_max_steps 2 keep each of the three rollout programs small (forward only, XLA's cheap code
+generation: the refill rollout, the R = 0 one and the one before refilling), and each is traced and compiled once
+however often it runs (`_program`); the gradient is the fourth program.
 """
 from __future__ import annotations
 
@@ -163,10 +165,18 @@ def test_negative_refills_is_a_one_line_config_error():
 def test_refills_keep_more_slot_steps_busy(setup, first_episodes):
     key, first_episodes = first_episodes
     q = 1 + REFILLS
-    out = _rollout(setup, np.arange(2 * q), [True, False], key=key, finetune_refills=REFILLS)
-    base, refill = first_episodes.active.mean(), out.active.mean()
-    print(f"active slot-steps: R=0 {base:.3f}, R={REFILLS} {refill:.3f}")
+    # test 1's program (a scan of MAX_STEPS * q steps), read over its first MAX_STEPS steps: a scan is causal and
+    # its step keys are a prefix of the longer scan's (jax.random.split with threefry_partitionable), so those
+    # steps are the rollout a scan of MAX_STEPS steps runs
+    out = _rollout(setup, np.arange(2 * q), [True, False], key=key, finetune_refills=REFILLS,
+                   finetune_scan_steps=MAX_STEPS * q)
+    head = lambda a: a[:MAX_STEPS]
+    base, refill = first_episodes.active.mean(), head(out.active).mean()
+    print(f"active slot-steps over {MAX_STEPS} steps: R=0 {base:.3f}, R={REFILLS} {refill:.3f}")
     # the same first episodes, the same keys: the slots run them identically until they end
+    first = head(out.queue) == 0
+    np.testing.assert_array_equal(head(out.node)[first], first_episodes.node[first])
+    np.testing.assert_array_equal(head(out.active)[first], first_episodes.active[first])
     np.testing.assert_array_equal(out.queue[0], 0)
     assert base < 1.0, "no episode ended early: nothing to refill (choose other episodes)"
     assert refill > base

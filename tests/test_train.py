@@ -8,7 +8,9 @@ programs, so the second run traces and compiles nothing). The one CLI test (trai
 same programs in two subprocesses, which trace them and read XLA's executables from the persistent compilation
 cache the reference filled (the Makefile's `.jax_cache`; without one they compile their own); being the same
 executables, their losses are bit-identical to the reference's. The 2-device check compiles its own program in a
-subprocess with 2 forced host devices, beside the CLI runs. Every program keeps XLA's default options: with cheap
+subprocess with 2 forced host devices, beside the CLI runs: the fine-tuning step, whose program compiles in about
+a third of the pretraining step's XLA time on CPU (both shard the batch through the same `parallel` code;
+tests/test_parallel.py checks a sharded gradient against a float64 one). Every program keeps XLA's default options: with cheap
 code generation for the training runs this file took longer as a whole, and for the 2-device program alone its
 results move away from the reference's by more than the sharding does (some 6e-4 relative on the first loss, 3e-3
 on the gradient norm, sign flips of AdamW's first update on near-zero gradients).
@@ -19,7 +21,7 @@ fine-tuning iterations:
   budget  in-process, both phases cut by a tiny wall-clock budget after their first iteration
   killed  CLI, the same config from scratch, SIGKILLed as soon as its first mid-training checkpoint exists
   resumed CLI `--resume` of `killed`, with a NaN injected into the depth loss at pretraining iteration NAN_ITER
-  dp2     one pretraining step from ref's initial checkpoint on 2 (forced host) devices
+  dp2     ref's first fine-tuning step, from its pretrained checkpoint, on 2 (forced host) devices
 """
 from __future__ import annotations
 
@@ -70,30 +72,27 @@ def _cmd(out: Path, *extra: str, resume: bool = False) -> list[str]:
 
 
 _DP2 = textwrap.dedent("""
-    import json, sys, time
+    import json, sys
     from pathlib import Path
     import jax, numpy as np
     from experiments import parallel
     from experiments.configs import get_config
+    from experiments.fault_injection import poison_array
     from experiments.make_train import jit_steps, make_train
+    from experiments.train import finetune_key
     from experiments.train_data import load_train_data
     from p3nav_jax.checkpoint import load_checkpoint
-    ckpt, out = Path(sys.argv[1]), Path(sys.argv[2])
-    cfg = get_config("tiny", sys.argv[3:])
+    ckpt, out, it = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+    cfg = get_config("tiny", sys.argv[4:])
     assert len(jax.devices()) == 2, jax.devices()
-    t0 = time.time()
-    while not ckpt.is_file():           # the reference run writes it after loading the data
-        if time.time() - t0 > 900:
-            raise SystemExit("no initial checkpoint")
-        time.sleep(0.5)
-    ck = load_checkpoint(ckpt)
+    ck = load_checkpoint(ckpt)                      # the reference's pretrained state, as its trainer goes on
     mesh = parallel.make_mesh()
-    state = parallel.replicate({"params": ck["params"], "opt": ck["opt_state"], "key": ck["extra"]["key"]}, mesh)
-    data = parallel.replicate(load_train_data(cfg), mesh)
     fns = make_train(cfg, mesh=mesh)
-    pre, _ = jit_steps(fns, mesh)
-    args = (state, data, np.int32(1), np.int32(0), np.array([-1, -1], np.int32))
-    compiled = pre.lower(*args).compile()
+    state = fns.finetune_init(ck["params"], finetune_key(ck["extra"]["key"]))
+    state, data = parallel.replicate((state, load_train_data(cfg)), mesh)
+    _, fin = jit_steps(fns, mesh)
+    args = (state, data, np.int32(it), poison_array(cfg.train, "finetune"))
+    compiled = fin.lower(*args).compile()
     hlo = compiled.as_text()
     new, m = compiled(*args)
     flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v)
@@ -143,8 +142,8 @@ def runs(tmp_path_factory):
     timings["ref"] = time.time() - t0
     dp_script = base / "dp2.py"
     dp_script.write_text(_DP2)
-    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "checkpoints" / "ckpt_00000000.safetensors"),
-                             str(base), *OVERRIDES], cwd=ROOT,
+    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "pretrained" / f"ckpt_{P_ITERS:08d}.safetensors"),
+                             str(base), str(P_ITERS), *OVERRIDES], cwd=ROOT,
                             env=_env(cache, "--xla_force_host_platform_device_count=2"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     t0 = time.time()
@@ -301,28 +300,29 @@ def test_two_device_step_equals_one_device_step(runs):
     base = runs["dp2"]
     info = json.loads((base / "dp2.json").read_text())
     assert info["all_reduce"] and info["param_devices"] == [0, 1]
-    ref0 = _records(runs["ref"])[0]
+    rec = _records(runs["ref"])[P_ITERS]             # the reference's first fine-tuning iteration
     m = info["metrics"]
-    assert m["total"] == pytest.approx(ref0["loss/total"], rel=1e-5, abs=1e-6)
-    assert m["grad_norm"] == pytest.approx(ref0["grad_norm"], rel=1e-4)
-    # parameters after the step (checkpoint 1 of the reference is the same step on one device): equal up to
-    # AdamW's first update, +-lr * g / (|g| + eps), whose sign only flips for |g| ~ eps, so a tiny minority of
-    # entries may differ by up to lr (2e-5 at iteration 0: warm-up 1/5 of 1e-4)
-    p1 = _flat(_ckpt(runs["ref"], 1)["params"])
+    for term in ("total", "ce_teacher", "ce_student"):
+        assert m[term] == pytest.approx(rec[f"loss/{term}"], rel=1e-5, abs=1e-6), term
+    assert m["grad_norm"] == pytest.approx(rec["grad_norm"], rel=1e-4)
+    # parameters after the step (checkpoint P_ITERS + 1 of the reference is the same step on one device): equal up
+    # to AdamW's first update (finetune_init starts a fresh optimiser), +-lr * g / (|g| + eps), whose sign only
+    # flips for |g| ~ eps, so a tiny minority of entries may differ by up to lr; the frozen modules exactly
+    p1 = _flat(_ckpt(runs["ref"], P_ITERS + 1)["params"])
     with np.load(base / "dp2_params.npz") as z:
         dp = {tuple(k.split("/")): z[k] for k in z.files}
     assert dp.keys() == p1.keys()
-    lr0 = ref0["lr"]
+    lr0 = rec["lr"]
     total = off = 0
     for k in p1:
         diff = np.abs(dp[k].astype(np.float64) - p1[k])
-        assert diff.max() <= lr0 * 1.001 + 1e-7, k
+        assert diff.max() <= (lr0 * 1.001 + 1e-7 if k[0] == "planner" else 0), k
         total += diff.size
         off += int((diff > 1e-6).sum())
     assert off <= 1e-3 * total, (off, total)
 
 
-# ---------------------------------------------------------------------------------- independent references
+# ----------------------------------------------------------------------------------- independent references
 def test_ground_truth_poses_against_numpy():
     import jax.numpy as jnp
     from experiments.make_train import ground_truth_poses
