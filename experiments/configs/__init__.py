@@ -156,7 +156,8 @@ def tiny_graph() -> Config:
     parameter tree (unused at its default weight 0) the same run gives 46.6 [36.4, 56.8] / 36.4 (2026-12-24): the
     logged losses agree to 1e-6 up to iteration 19 and drift apart from iteration 39, float rounding of the changed
     program (presumably the extra leaf in tree-wide sums such as the gradient norm): a measure of how far one
-    300-iteration run lies from another."""
+    300-iteration run lies from another. After the discrete-execution fix (a hop onto a viewpoint closer than 0.5
+    m is a move; three of the training houses hold such pairs): 47.7 [37.5, 58.0] / 44.3 (2026-12-25)."""
     return derive(tiny(), "tiny-graph", env=dict(mode="discrete", candidates="graph"),
                   data=dict(train_houses=36, r2r_paths_train=8, val_unseen_houses=4, r2r_paths_unseen=16,
                             test_unseen_houses=2),
