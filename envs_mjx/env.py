@@ -35,7 +35,7 @@ from .scene_types import Scene, slot_limit_mask, slot_types, slot_usage
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 _FAR = 1.0e6
-DISCRETE_SAME = 0.5     # metres: a discrete hop this close to, and nearest to, the current viewpoint stays (merge radius)
+DISCRETE_SAME = 0.5     # metres: a discrete hop this close to, and nearest to, the current viewpoint stays
 
 
 class EpisodeArrays(NamedTuple):

@@ -10,10 +10,10 @@ cache the reference filled (the Makefile's `.jax_cache`; without one they compil
 executables, their losses are bit-identical to the reference's. The 2-device check compiles its own program in a
 subprocess with 2 forced host devices, beside the CLI runs: the fine-tuning step, whose program compiles in about
 a third of the pretraining step's XLA time on CPU (both shard the batch through the same `parallel` code;
-tests/test_parallel.py checks a sharded gradient against a float64 one). Every program keeps XLA's default options: with cheap
-code generation for the training runs this file took longer as a whole, and for the 2-device program alone its
-results move away from the reference's by more than the sharding does (some 6e-4 relative on the first loss, 3e-3
-on the gradient norm, sign flips of AdamW's first update on near-zero gradients).
+tests/test_parallel.py checks a sharded gradient against a float64 one). Every program keeps XLA's default
+options: with cheap code generation for the training runs this file took longer as a whole, and for the 2-device
+program alone its results move away from the reference's by more than the sharding does (some 6e-4 relative on
+the first loss, 3e-3 on the gradient norm, sign flips of AdamW's first update on near-zero gradients).
 
 Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (stage 1 for the first) and F_ITERS
 fine-tuning iterations:
@@ -142,9 +142,9 @@ def runs(tmp_path_factory):
     timings["ref"] = time.time() - t0
     dp_script = base / "dp2.py"
     dp_script.write_text(_DP2)
-    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(ref / "pretrained" / f"ckpt_{P_ITERS:08d}.safetensors"),
-                             str(base), str(P_ITERS), *OVERRIDES], cwd=ROOT,
-                            env=_env(cache, "--xla_force_host_platform_device_count=2"),
+    pretrained = ref / "pretrained" / f"ckpt_{P_ITERS:08d}.safetensors"
+    p_dp = subprocess.Popen([sys.executable, str(dp_script), str(pretrained), str(base), str(P_ITERS), *OVERRIDES],
+                            cwd=ROOT, env=_env(cache, "--xla_force_host_platform_device_count=2"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     t0 = time.time()
     budget_out = io.StringIO()          # the trainer's phase messages (progress-bar writes) go to stdout
@@ -322,7 +322,7 @@ def test_two_device_step_equals_one_device_step(runs):
     assert off <= 1e-3 * total, (off, total)
 
 
-# ----------------------------------------------------------------------------------- independent references
+# ---------------------------------------------------------------------------------- independent references
 def test_ground_truth_poses_against_numpy():
     import jax.numpy as jnp
     from experiments.make_train import ground_truth_poses
