@@ -10,13 +10,17 @@
 #   LIMIT (430: the training script's budget, data build included; the curve and val_seen take ~220 s more);
 #   PRETRAIN_ITERS (0: none, as tiny-graph), PRETRAIN_S (60): pretraining before fine-tuning (paper_gpu_run.sh's);
 #   SETS: more --set overrides after the recipe's own. NO_INSTALL=1 tries it on a CPU.
+#   CONFIG (tiny-graph): the preset; small-graph is the wider planner on data where only the instruction tells a
+#   start's goals apart (experiments/results/2026-12-25_h100_tiny-graph, run 2: CONFIG=small-graph TRAIN_HOUSES=240
+#   FINETUNE_S=130 LIMIT=420 VAL_SEEN_EPISODES=128).
 # The recipe's own overrides: gpu_common.sh's graph_recipe_sets. Figures: experiments/results/
 # 2026-12-22_h100_tiny-graph, 2026-12-24_h200_tiny-graph.
 set -u
 T0=$(date +%s)
 OUT=${OUT:-/tmp/out}
 W=/tmp/recipe_out
-RUN=$PWD/runs/gpu_tiny-graph
+CONFIG=${CONFIG:-tiny-graph}
+RUN=$PWD/runs/gpu_$CONFIG
 rm -rf "$W" "$RUN"; mkdir -p "$W" "$OUT"     # a new run each time (the settings may differ)
 . "$(dirname "$0")/gpu_common.sh"
 R=$(graph_recipe_sets)
@@ -26,7 +30,7 @@ pack() {
   tar -C / -cf "$OUT/all.tar" --exclude="checkpoints" "${W#/}" "${RUN#/}" 2>/dev/null
   echo "packed at $(( $(date +%s) - T0 )) s"
 }
-CONFIG=tiny-graph PRETRAIN_ITERS=${PRETRAIN_ITERS:-0} PRETRAIN_S=${PRETRAIN_S:-60} FINETUNE_ITERS=${FINETUNE_ITERS:-1200} FINETUNE_S=${FINETUNE_S:-150} \
+CONFIG=$CONFIG PRETRAIN_ITERS=${PRETRAIN_ITERS:-0} PRETRAIN_S=${PRETRAIN_S:-60} FINETUNE_ITERS=${FINETUNE_ITERS:-1200} FINETUNE_S=${FINETUNE_S:-150} \
   TRAIN_HOUSES=${TRAIN_HOUSES:-400} VAL_HOUSES=${VAL_HOUSES:-12} BASELINES=random,expert LIMIT=${LIMIT:-430} \
   OUT=$W SETS="$R" bash "$(dirname "$0")/paper_gpu_run.sh"
 pack
@@ -35,9 +39,9 @@ gpu_xla_env
 D="--set data.train_houses=${TRAIN_HOUSES:-400} --set data.val_unseen_houses=${VAL_HOUSES:-12}"
 D="$D --set data.test_unseen_houses=1"        # paper_gpu_run.sh's data settings, so the same dataset is read
 S="$D --set env.mode=discrete --set env.agent.solver_iterations=2 $R"
-python3 -m experiments.learning_curve --config tiny-graph --run "$RUN" $S 2>&1 | drop_warp_noise | tee "$W/curve.log"
+python3 -m experiments.learning_curve --config "$CONFIG" --run "$RUN" $S 2>&1 | drop_warp_noise | tee "$W/curve.log"
 pack
-python3 -m experiments.evaluate --config tiny-graph --checkpoint "$RUN/checkpoints" --split val_seen \
+python3 -m experiments.evaluate --config "$CONFIG" --checkpoint "$RUN/checkpoints" --split val_seen \
   --family r2r --policy model,random,expert --instructions true,shuffled,same_start \
   --max-episodes "${VAL_SEEN_EPISODES:-256}" --out "$W/val_seen" $S 2>&1 | drop_warp_noise \
   | tee "$W/val_seen.log" | tail -30

@@ -55,7 +55,8 @@ from . import parallel
 from .configs import ConfigError, add_config_arguments, get_config, to_dict
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
-__all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key", "table_legend"]
+__all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key",
+           "finetune_state", "table_legend"]
 
 # config fields that must match for --resume (the rest, e.g. logging or iteration counts, may change)
 RESUME_COMPARE = ("seed", "model", "optim", "env", "data", "train.family", "train.pretrain_batch",
@@ -93,6 +94,13 @@ def finetune_key(pretrain_key):
     """The fine-tuning state's PRNG key, a pure function of the pretraining state's (so a run resumed at the
     phase boundary draws the same fine-tuning batches)."""
     return jax.random.fold_in(pretrain_key, 0xF1)
+
+
+def finetune_state(fns, pretrained):
+    """The fine-tuning state that follows a pretraining state {'params', 'key', ...} (`make_train.TrainFns`):
+    the pretrained parameters, a fresh optimiser and the key `finetune_key` derives, so every path into
+    fine-tuning (the phase boundary, a resume there, the ahead-of-time compile's shapes) starts alike."""
+    return fns.finetune_init(pretrained["params"], finetune_key(pretrained["key"]))
 
 
 def _spec(shapes, like):
@@ -424,7 +432,7 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
         log(f"initialised parameters ({sum(x.size for x in jax.tree_util.tree_leaves(state['params'])):,}) in "
             f"{time.perf_counter() - t0:.1f} s")
     if phase == "pretrain" and step >= P:
-        state = fns.finetune_init(state["params"], finetune_key(state["key"]))
+        state = finetune_state(fns, state)
         phase = "finetune"
     if main_proc:   # after the resume check: a refused resume leaves the run directory as it was
         _write_json(out / "config.json", to_dict(cfg))
@@ -498,8 +506,7 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
     fin_future = eval_future = None
     fin_args = lambda st: (fin_jit, (st, data, np.int32(P), poison_array(tcfg, "finetune")), xla)
     if tcfg.compile_ahead and step < P + F and F > 0:
-        fin_spec = _spec(jax.eval_shape(lambda s: fns.finetune_init(s["params"], finetune_key(s["key"])), state),
-                         state)
+        fin_spec = _spec(jax.eval_shape(lambda s: finetune_state(fns, s), state), state)
         fin_future = pool.submit(compile_timed, *fin_args(fin_spec))
     if tcfg.compile_ahead and evaluate and main_proc:
         eval_future = pool.submit(_warm_up_eval, cfg)
@@ -520,7 +527,7 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
             step = P
             if main_proc:
                 _save(out / "pretrained", P, state, cfg, "pretrain", 1)
-            state = place(fns.finetune_init(state["params"], finetune_key(state["key"])))
+            state = place(finetune_state(fns, state))
             phase = "finetune"
         if phase == "finetune" and step < P + F:
             t0 = time.perf_counter()

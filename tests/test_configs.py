@@ -51,6 +51,19 @@ def test_tiny_graph_is_tiny_on_the_navigation_graph():
     assert "evaluated on SynR2R val_unseen in discrete mode" in T.table_legend(g, ("model",), ("true",))
 
 
+def test_small_graph_lets_only_the_instruction_tell_goals_apart():
+    """small-graph (issue 40's GPU preset): tiny-graph's perception, evaluation and schedule, a wider planner, and
+    data whose starts each lead to several goals with disjoint success regions (goals of a start at least twice the
+    success radius apart along the floor), so a language-blind walker reaches at most one goal of a start."""
+    g, s = get_config("tiny-graph"), get_config("small-graph")
+    assert (s.env.mode, s.env.candidates, s.eval.discrete, s.train.pretrain_iters) == ("discrete", "graph", "all", 0)
+    assert s.data.r2r_goals_per_start >= 3 and s.data.goal_separation >= 2 * s.env.success_distance
+    assert s.env.scene.min_rooms > g.env.scene.max_rooms and s.model.d_model == 4 * g.model.d_model
+    perception = ("backbone_widths", "bev_size", "depth_bins", "num_object_queries", "num_scene_queries")
+    assert all(getattr(s.model, f) == getattr(g.model, f) for f in perception)
+    assert "text" in s.train.finetune_modules and s.train.goal_dist_weight > 0
+
+
 def test_tiny_lm_is_tiny_with_the_pretrained_text_encoder():
     """tiny-lm: tiny's every field but the instruction encoder, MiniLM's (its parameter tree is the packaged
     MiniLM's, projected to d_model by the planner's text projection)."""

@@ -79,7 +79,7 @@ _DP2 = textwrap.dedent("""
     from experiments.configs import get_config
     from experiments.fault_injection import poison_array
     from experiments.make_train import jit_steps, make_train
-    from experiments.train import finetune_key
+    from experiments.train import finetune_state
     from experiments.train_data import load_train_data
     from p3nav_jax.checkpoint import load_checkpoint
     ckpt, out, it = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
@@ -88,7 +88,7 @@ _DP2 = textwrap.dedent("""
     ck = load_checkpoint(ckpt)                      # the reference's pretrained state, as its trainer goes on
     mesh = parallel.make_mesh()
     fns = make_train(cfg, mesh=mesh)
-    state = fns.finetune_init(ck["params"], finetune_key(ck["extra"]["key"]))
+    state = finetune_state(fns, {"params": ck["params"], "key": ck["extra"]["key"]})
     state, data = parallel.replicate((state, load_train_data(cfg)), mesh)
     _, fin = jit_steps(fns, mesh)
     args = (state, data, np.int32(it), poison_array(cfg.train, "finetune"))

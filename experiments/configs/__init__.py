@@ -164,3 +164,33 @@ def tiny_graph() -> Config:
                   train=dict(pretrain_iters=0, finetune_batch=8, finetune_lr=1e-3, finetune_warmup=0,
                              finetune_iters=300, log_every=20, ckpt_every=50),
                   eval=dict(discrete="all", batch_size=16))
+
+
+@register("small-graph")
+def small_graph() -> Config:
+    """Issue 40's GPU preset on the navigation graph (`CONFIG=small-graph bash experiments/gpu_graph_recipe.sh`):
+    `tiny-graph` with a planner four times as wide and data in which only the instruction tells a start's goals
+    apart. Model: d_model 128, 8 heads, 2 layers in each planner branch, a 2-layer random BERT of hidden 128
+    trained with the planner (train.finetune_modules), dropout 0.1, the goal-distance head at weight 1; perception
+    stays `tiny`'s, at its initialisation (no pretraining). Data: houses of 5-8 rooms (tiny's 3-4 leave too few
+    places for a path of 5-7 viewpoints to end: another path of a house ended within 3 m of a goal 29 % of the time,
+    16 % in these) with the default scene's slots, and 3 goals per start at least 6 m apart along the floor, so no
+    stopping point lies within the 3 m success radius of two goals of a start and a language-blind walker can reach
+    at most one of them. 240 training houses (3,822 episodes, 3,568 sharing a start with another goal), 12
+    val_unseen houses (384 episodes). Fine-tuning at batch 64, physics at 2 solver iterations (teleporting moves).
+    One H100 (2026-12-25, experiments/results/2026-12-25_h100_tiny-graph, run 2; 688 iterations in a 130 s budget,
+    seed 0): SynR2R val_unseen SR 41.1 [35.9, 46.1], shuffled instructions 24.7, same-start instructions 17.1
+    against 39.9 on those episodes; random 5.5, expert 100. Not a CPU preset: one fine-tuning iteration at batch
+    64 is some 10 s on 2 cores."""
+    t = tiny_graph()
+    return derive(t, "small-graph",
+                  env=dict(scene=dataclasses.replace(t.env.scene, min_rooms=5, max_rooms=8, max_boxes=320,
+                                                     max_objects=96, max_viewpoints=96),
+                           agent=dataclasses.replace(t.env.agent, solver_iterations=2)),
+                  model=dict(d_model=128, n_heads=8, ffn_dim=256, isg_layers=2, pfe_layers=2, gmc_layers=2,
+                             text_hidden=128, text_heads=4, text_intermediate=256, dropout=0.1),
+                  data=dict(train_houses=240, val_unseen_houses=12, test_unseen_houses=1, r2r_goals_per_start=3,
+                            goal_separation=6.0),
+                  train=dict(finetune_batch=64, finetune_modules=("planner", "text"), goal_dist_weight=1.0,
+                             finetune_iters=1200, ckpt_every=300, keep_checkpoints=20, log_every=25),
+                  eval=dict(batch_size=64, max_episodes=0))
