@@ -23,6 +23,7 @@ embeddings go through a fixed seeded Gaussian projection and are L2-normalised a
 from __future__ import annotations
 
 import argparse
+import collections
 import concurrent.futures as cf
 import dataclasses
 import json
@@ -330,22 +331,37 @@ def assemble_episodes(cfg: Config, work: Path, partition: dict[str, list[int]]) 
     return stats
 
 
+def _goals_by_start(eps) -> dict:
+    """{start: Counter(goal -> episodes)}. A start is (house, start position to the millimetre), a goal the first
+    goal position to the millimetre."""
+    goals: dict = {}
+    for ep in eps:
+        start = (ep.scene_id, tuple(round(float(v), 3) for v in ep.start_position))
+        goals.setdefault(start, collections.Counter())[tuple(round(float(v), 3) for v in ep.goals[0]["position"])] += 1
+    return goals
+
+
 def shared_starts(eps) -> tuple[int, int]:
     """(episodes whose start viewpoint is the start of another goal's episode in the same house, distinct starts):
-    data.r2r_goals_per_start at work. A start is (house, start position to the millimetre), a goal the first
-    goal position; the instructions of one path share their start and goal, so they count only with a second
-    goal."""
-    goals: dict = {}
-    key = lambda ep: (ep.scene_id, tuple(round(float(v), 3) for v in ep.start_position))
-    for ep in eps:
-        goals.setdefault(key(ep), set()).add(tuple(round(float(v), 3) for v in ep.goals[0]["position"]))
-    return sum(len(goals[key(ep)]) > 1 for ep in eps), len(goals)
+    data.r2r_goals_per_start at work. The instructions of one path share their start and goal, so they count only
+    with a second goal."""
+    goals = _goals_by_start(eps)
+    return sum(sum(g.values()) for g in goals.values() if len(g) > 1), len(goals)
+
+
+def blind_reachable(eps) -> int:
+    """Episodes a language-blind policy can succeed on at most, when the goals of a start are at least twice the
+    success radius apart (data.goal_separation >= 2 env.success_distance: no stopping point succeeds for two of
+    them): such a policy takes one route from a start pose whatever the instruction (a start's goals share its
+    heading), so per start only the episodes of one goal; summed over starts, the largest such count."""
+    return sum(max(g.values()) for g in _goals_by_start(eps).values())
 
 
 def _split_stats(eps, role_houses: int) -> dict:
     if not eps:
         return {"houses": role_houses, "episodes": 0}
     shared, starts = shared_starts(eps)
+    blind = blind_reachable(eps)
     geo = np.array([e.geodesic_distance for e in eps])
     length = np.array([e.extra["info"]["path_length"] for e in eps])
     words = np.array([I.word_count(e.instruction_text) for e in eps])
@@ -355,7 +371,7 @@ def _split_stats(eps, role_houses: int) -> dict:
             "geodesic_p90": float(np.percentile(geo, 90)), "words_mean": float(words.mean()),
             "words_p10": float(np.percentile(words, 10)), "words_p90": float(np.percentile(words, 90)),
             "viewpoints_min": int(nvp.min()), "viewpoints_max": int(nvp.max()),
-            "starts": starts, "shared_start_episodes": shared,
+            "starts": starts, "shared_start_episodes": shared, "blind_reachable_episodes": blind,
             "viewpoints_hist": {int(k): int(v) for k, v in zip(*np.unique(nvp, return_counts=True))}}
 
 
@@ -419,7 +435,10 @@ def draw_examples(cfg: Config, work: Path, partition: dict) -> dict:
 
 
 # --------------------------------------------------------------------------------------- summary
-def summary_table(manifest: dict) -> str:
+def summary_table(manifest: dict, success_distance: float) -> str:
+    """The build's report: per family and split the counts and means, the realism line against genuine R2R-CE,
+    the shared-start count and, where the goals of a start are at least 2 x success_distance (env's) apart, the
+    most a language-blind policy can score on each SynR2R-CE split (`blind_reachable`)."""
     rows = [f"dataset {manifest['name']}  hash {manifest['config_hash'][:12]}  houses: "
             + ", ".join(f"{k} {len(v)}" for k, v in manifest["houses"].items())
             + f"  (skipped seeds: {len(manifest['skipped_houses'])})"]
@@ -447,6 +466,14 @@ def summary_table(manifest: dict) -> str:
     if shared:
         rows.append("training episodes sharing their start with another goal (only the instruction tells them "
                     "apart): " + ", ".join(shared))
+    if manifest["config"]["data"].get("goal_separation", 0.0) >= 2 * success_distance \
+            and "SynR2R-CE" in manifest["stats"]:
+        sp = manifest["stats"]["SynR2R-CE"]["splits"]
+        bound = [f"{k} {100 * v['blind_reachable_episodes'] / v['episodes']:.1f} %" for k, v in sp.items()
+                 if v["episodes"] and "blind_reachable_episodes" in v]
+        if bound:   # manifests written before the count was kept have none
+            rows.append("SynR2R-CE: a language-blind policy succeeds on at most " + ", ".join(bound)
+                        + " (one route per start pose; the goals of a start are twice the success radius apart)")
     ph = ", ".join(f"{k} {v:.0f} s" for k, v in manifest.get("phase_seconds", {}).items())
     cp = ", ".join(f"{k} {v:.0f} s" for k, v in manifest.get("phase_cpu_seconds", {}).items())
     rows.append(f"map texts {manifest['map_texts']} unique; build {manifest['build_seconds']:.0f} s wall ({ph}); "
@@ -485,7 +512,7 @@ def build(cfg: Config, out_root="data", workers: int | None = None, force: bool 
             if progress:
                 print(f"{final}: up to date" if m.get("config_hash") == h else
                       f"{final}: built by other generator sources; kept (the data this run was trained on)")
-                print(summary_table(m))
+                print(summary_table(m, cfg.env.success_distance))
             return final
     work = out_root / f".{final.name}.build-{h[:16]}"
     (work / "houses").mkdir(parents=True, exist_ok=True)
@@ -528,7 +555,7 @@ def build(cfg: Config, out_root="data", workers: int | None = None, force: bool 
     else:
         os.replace(work, final)
     if progress:
-        print(summary_table(manifest))
+        print(summary_table(manifest, cfg.env.success_distance))
     return final
 
 

@@ -152,7 +152,8 @@ def test_reverie_arrays_and_pictures(built):
 def test_goals_per_start_and_the_shared_start_count(built):
     """The R2R and RxR splits have CFG.data.*_goals_per_start goals per start (at most; R2R train: most starts,
     the others where a house had no further goal data.goal_separation away), and the manifest's count of episodes
-    sharing their start with another goal equals one made here from the episode files' raw JSON."""
+    sharing their start with another goal, and its bound on a language-blind policy (per start, the episodes of its
+    most frequent goal), equal counts made here from the episode files' raw JSON."""
     import gzip
     m = ds.load_manifest(built)
     k = {"SynR2R-CE": CFG.data.r2r_goals_per_start, "SynRxR-CE": CFG.data.rxr_goals_per_start}
@@ -162,17 +163,28 @@ def test_goals_per_start_and_the_shared_start_count(built):
             path = ds.episode_paths(built, fam, split)[0]
             with gzip.open(path, "rt") as f:
                 raw = json.load(f)["episodes"]
-            goals = {}
+            goals, per_goal = {}, {}
             for e in raw:
-                goals.setdefault((e["scene_id"], tuple(np.round(e["start_position"], 3))), set()).add(
-                    tuple(np.round(e["goals"][0]["position"], 3)))
+                start = (e["scene_id"], tuple(np.round(e["start_position"], 3)))
+                goal = tuple(np.round(e["goals"][0]["position"], 3))
+                goals.setdefault(start, set()).add(goal)
+                per_goal[start + goal] = per_goal.get(start + goal, 0) + 1
             sizes = [len(g) for g in goals.values()]
             shared = sum(len(goals[(e["scene_id"], tuple(np.round(e["start_position"], 3)))]) > 1 for e in raw)
+            blind = sum(max(per_goal[s + g] for g in gs) for s, gs in goals.items())
             st = m["stats"][fam]["splits"][split]
             assert (st["shared_start_episodes"], st["starts"]) == (shared, len(goals)), (fam, split)
+            assert st["blind_reachable_episodes"] == blind and len(goals) <= blind <= len(raw), (fam, split)
+            assert (blind < len(raw)) == (shared > 0), (fam, split)
             assert max(sizes) <= k[fam]
             if fam == "SynR2R-CE" and split == "train":
                 assert 2 * sizes.count(k[fam]) >= len(sizes) and shared >= len(raw) // 2
+    # the report states the bound only where it holds: goals of a start at least twice the success radius apart
+    sep = CFG.data.goal_separation
+    assert "language-blind" not in bd.summary_table(m, CFG.env.success_distance)
+    sp = m["stats"]["SynR2R-CE"]["splits"]["train"]
+    assert (f"train {100 * sp['blind_reachable_episodes'] / sp['episodes']:.1f} %"
+            in bd.summary_table(m, sep / 2).split("language-blind policy succeeds on at most ")[1])
 
 
 def test_dataset_slot_limits_cover_every_house(built):
