@@ -144,6 +144,12 @@ class DataConfig:
     # 2026-12-24_cpu_tiny_graph). A start with no goal that far keeps the one it has. 0 is the sampling without the
     # limit, draw for draw.
     goal_separation: float = 3.0
+    # Fewest goals a start keeps (R2R and RxR): a start the house cannot give this many goals, data.goal_separation
+    # apart, is dropped instead of kept with fewer (1: every start is kept, as before). With the goals
+    # 2 x success radius apart and every start holding k goals, a policy that ignores the instruction succeeds on
+    # at most 1 / k of the episodes; starts of fewer goals raised that bound to 45-53 % with k = 3 (experiments/
+    # results/2026-12-25_h100_tiny-graph), so the shuffled-instruction row could stay high on the walking prior.
+    min_goals_per_start: int = 1
     r2r_min_hops: int = 4               # 5-7 viewpoints: genuine R2R-CE reference paths have 4-7, mostly 5-7
     r2r_max_hops: int = 6
     r2r_min_geodesic: float = 5.0

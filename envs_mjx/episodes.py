@@ -282,7 +282,7 @@ def _pair_key(i: int, j: int) -> tuple[int, int]:
 
 
 def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, exclude: set,
-                      apart=None) -> list[PathSample]:
+                      apart=None, at_least: int = 1) -> list[PathSample]:
     """Up to n paths from `candidates`, an iterable of (start, goal, path()) in random order (path() -> viewpoint
     list, or None when the candidate is not usable), in groups of k distinct goals per start that share one start
     heading (data.r2r_goals_per_start): the same start pose leads to k goals and only the instruction tells them
@@ -295,7 +295,10 @@ def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, excl
     takes no further goals (k > 1: one start pose, one group). Pending groups left at the end (starts with fewer
     than k usable goals: "where the house allows") are committed largest first, so the path count stays n where
     the house has n pairs. k = 1 commits every candidate at once and closes no start, which is the earlier
-    sampling draw for draw (the same rng calls in the same order)."""
+    sampling draw for draw (the same rng calls in the same order). at_least > 1 (data.min_goals_per_start):
+    `_full_groups_by_start` instead."""
+    if at_least > 1:
+        return _full_groups_by_start(candidates, k, n, rng, exclude, apart, at_least)
     out: list[PathSample] = []
     pending: dict[int, list[list[int]]] = {}
     held: set = set()
@@ -336,6 +339,70 @@ def _grouped_by_start(candidates, k: int, n: int, rng: np.random.Generator, excl
     return out
 
 
+def _full_groups_by_start(candidates, k: int, n: int, rng: np.random.Generator, exclude: set, apart,
+                          at_least: int, budget: int = 4000) -> list[PathSample]:
+    """`_grouped_by_start` where no start keeps fewer than at_least goals (data.min_goals_per_start > 1): a start
+    the house cannot give that many goals, pairwise apart, is dropped instead, so that with the goals twice the
+    success radius apart a language-blind walker succeeds on at most 1 / at_least of the episodes. The starts in
+    the order the shuffled candidates first name them; for each, a depth-first search over its candidates (in
+    drawn order, at most `budget` nodes) for min(k, paths still wanted) distinct goals, pairwise apart, whose
+    pairs are not in `exclude`, else the largest set found of at least at_least goals. A search rather than the
+    greedy pass, whose pending pairs of goals often leave no room for a third: in the first 12 houses of
+    `small-graph` (5-8 rooms, 3 goals 6 m apart, 9 paths wanted per house) the greedy pass with the minimum would
+    keep 60 paths, the search keeps 78 (103 with starts of fewer goals; 3 of the houses have no start with 3
+    such goals)."""
+    by_start: dict[int, list] = {}
+    for i, j, make in candidates:
+        by_start.setdefault(int(i), []).append((int(j), make))
+    out: list[PathSample] = []
+    for start, cands in by_start.items():
+        want = min(k, n - len(out))
+        if want < at_least:
+            break
+        group = _goal_search(start, cands, want, at_least, exclude, apart, budget)
+        if group:
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            for path in group:
+                exclude.add(_pair_key(path[0], path[-1]))
+                out.append(PathSample(path, yaw))
+    return out
+
+
+def _goal_search(start: int, cands: list, want: int, at_least: int, exclude: set, apart, budget: int) -> list:
+    """[path] of `want` distinct goals of one start, pairwise apart (apart(a, b); None: always), pairs not in
+    `exclude`, found depth-first over cands ([(goal, path())] in drawn order; path() -> list or None, called
+    once per candidate) within `budget` nodes; else the largest set found if it holds >= at_least, else []."""
+    paths: dict[int, list | None] = {}
+    best: list = []
+    nodes = 0
+
+    def usable(idx):
+        if idx not in paths:
+            paths[idx] = cands[idx][1]()
+        return paths[idx] is not None
+
+    def dfs(first: int, chosen: list) -> bool:
+        nonlocal best, nodes
+        if len(chosen) > len(best):
+            best = list(chosen)
+        if len(chosen) == want:
+            return True
+        for idx in range(first, len(cands)):
+            nodes += 1
+            if nodes > budget:
+                return False
+            j = cands[idx][0]
+            if (_pair_key(start, j) in exclude or any(j == cands[c][0] for c in chosen)
+                    or (apart is not None and not all(apart(cands[c][0], j) for c in chosen)) or not usable(idx)):
+                continue
+            if dfs(idx + 1, chosen + [idx]) or nodes > budget:
+                return len(best) == want
+        return False
+
+    dfs(0, [])
+    return [paths[c] for c in best] if len(best) >= at_least else []
+
+
 def goals_apart(geodesic: np.ndarray, separation: float):
     """apart(a, b) for `_grouped_by_start`: viewpoints a, b at least `separation` metres apart along the floor
     (geodesic (V, V)); None where separation <= 0 (every pair)."""
@@ -357,7 +424,8 @@ def sample_r2r(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude
     rng.shuffle(pairs)
     cands = ((int(i), int(j), lambda i=i, j=j: extract_path(ctx.nxt, int(i), int(j))) for i, j in pairs)
     return _grouped_by_start(cands, int(getattr(cfg, "r2r_goals_per_start", 1)), n, rng, exclude,
-                             goals_apart(geo, float(getattr(cfg, "goal_separation", 0.0))))
+                             goals_apart(geo, float(getattr(cfg, "goal_separation", 0.0))),
+                             int(getattr(cfg, "min_goals_per_start", 1)))
 
 
 def sample_rxr(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude: set) -> list[PathSample]:
@@ -384,7 +452,8 @@ def sample_rxr(ctx: HouseContext, cfg, rng: np.random.Generator, n: int, exclude
 
     cands = ((int(s[q]), int(e[q]), lambda q=q: make(int(s[q]), int(mid[q]), int(e[q]))) for q in idx)
     return _grouped_by_start(cands, int(getattr(cfg, "rxr_goals_per_start", 1)), n, rng, exclude,
-                             goals_apart(g.vp_geodesic, float(getattr(cfg, "goal_separation", 0.0))))
+                             goals_apart(g.vp_geodesic, float(getattr(cfg, "goal_separation", 0.0))),
+                             int(getattr(cfg, "min_goals_per_start", 1)))
 
 
 def _reverie_candidates(ctx: HouseContext, cfg) -> list[tuple[int, int | None, list[int], list[int]]]:
