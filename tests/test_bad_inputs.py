@@ -157,6 +157,8 @@ for _name, _set, _expected in [
         ("heading_jitter_above_180", "train.heading_jitter_deg=270", "'train.heading_jitter_deg' must be in [0, 180]"),
         ("goal_dist_weight_negative", "train.goal_dist_weight=-1", "'train.goal_dist_weight' must be >= 0.0"),
         ("goals_per_start_zero", "data.r2r_goals_per_start=0", "'data.r2r_goals_per_start' must be >= 1, got 0"),
+        ("min_goals_above_goals", "data.min_goals_per_start=3",
+         "expected data.min_goals_per_start <= data.r2r_goals_per_start"),
         ("b1_above_one", "optim.b1=1.5", "'optim.b1' must be in [0, 1)"),
         ("stop_prob_above_one", "eval.random_stop_prob=2", "'eval.random_stop_prob' must be in [0, 1]"),
         ("render_height_zero", "env.render.height=0", "'env.render.height' must be >= 1"),

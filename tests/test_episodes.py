@@ -317,6 +317,39 @@ def test_one_goal_per_start_is_the_earlier_sampling(ctxs):
             assert [(p.path, p.start_yaw) for p in a] == [(p.path, p.start_yaw) for p in b] and ex_a == ex_b
 
 
+@pytest.mark.parametrize("k,sep", [(3, 3.0), (2, 6.0)])
+def test_min_goals_per_start_keeps_only_full_starts(ctxs, k, sep):
+    """data.min_goals_per_start = k: every kept start has k goals, pairwise data.goal_separation apart (geodesic),
+    one heading, every unordered pair once; with every pair open to the sampler (n unbounded) a start left out
+    has no k free goals pairwise that far apart (brute force over its usable goals)."""
+    import itertools
+    d = dataclasses.replace(CFG.data, r2r_goals_per_start=k, rxr_goals_per_start=k, goal_separation=sep,
+                            min_goals_per_start=k)
+    kept = 0
+    for ctx in ctxs:
+        geo = ctx.navgraph.vp_geodesic
+        for fn, n in ((E.sample_r2r, 6), (E.sample_rxr, 4), (E.sample_r2r, 10 ** 6)):
+            excl = {(0, 5)}
+            out = fn(ctx, d, np.random.default_rng([2, ctx.seed]), n, excl)
+            pairs = [(min(p.path[0], p.path[-1]), max(p.path[0], p.path[-1])) for p in out]
+            assert len(out) <= n and len(set(pairs)) == len(pairs) and (0, 5) not in pairs
+            groups = {}
+            for p in out:
+                groups.setdefault(p.path[0], []).append(p)
+            for g in groups.values():
+                goals = [p.path[-1] for p in g]
+                assert len(set(goals)) == len(goals) == k and len({p.start_yaw for p in g}) == 1
+                assert all(geo[a, b] >= sep for a in goals for b in goals if a != b)
+            kept += len(out)
+            if n == 10 ** 6:
+                ok = _r2r_ok(ctx, d)
+                for s in set(np.nonzero(ctx.navgraph.vp_mask)[0]) - set(groups):
+                    free = [j for j in np.nonzero(ok[s])[0] if (min(s, j), max(s, j)) not in excl]
+                    assert not any(all(geo[a, b] >= sep for a, b in itertools.combinations(c, 2))
+                                   for c in itertools.combinations(free, k)), (ctx.seed, s)
+    assert kept > 0
+
+
 def _r2r_ok(ctx, d):
     m = ctx.navgraph.vp_mask
     geo = ctx.navgraph.vp_geodesic
