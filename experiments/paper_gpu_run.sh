@@ -14,7 +14,9 @@
 #   needs: .whl (mujoco, mujoco-mjx, trimesh, glfw wheels for cp312) and .textmodel
 #          (python -m experiments.pack_text_model .textmodel); both are git-ignored. See README "Running on a GPU".
 #   LIMIT (s, default 560): wall budget of the whole script; the trainer gets what the data build leaves, and
-#          the copy to $OUT runs after it (keep LIMIT some 20 s under any outer timeout).
+#          the copy to $OUT runs after it (keep LIMIT some 20 s under any outer timeout). A trainer still running
+#          at the limit gets SIGTERM and checkpoints the state it reached (exit status 143; the end-of-run
+#          evaluation is then skipped, and gpu_graph_recipe.sh's learning curve includes that checkpoint).
 #   CONFIG (paper), NO_INSTALL (unset): for trying the script on a CPU (CONFIG=tiny NO_INSTALL=1).
 #   RUN_NAME (gpu_$CONFIG): the run folder under runs/ (another name: a run apart from the preset's).
 #   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES (16, 2).

@@ -24,7 +24,8 @@ end). The steps are `experiments.make_train`'s compiled programs; this file is t
   an existing run directory or a resume config mismatch exit with status 2 and a one-line message before any
   compilation; a non-finite loss or gradient stops the run with a message naming the iteration and the loss
   terms (exit status 3); the compiled step has already refused the update and no checkpoint is written after it, so the
-  last checkpoint is the last good state;
+  last checkpoint is the last good state; SIGTERM (`timeout`'s, a scheduler's) stops the run after the iteration in
+  flight with a checkpoint of that state, which `--resume` continues (exit status 143);
 - with several devices the mini-batch is sharded over all of them (`experiments.parallel`), multi-host when
   the coordinator variables are set: process 0 alone builds the dataset, writes the log, checkpoints and
   progress bar and runs the end-of-run evaluation; the other processes wait for it.
@@ -39,6 +40,7 @@ import json
 import math
 import os
 import platform
+import signal
 import sys
 import threading
 import time
@@ -55,7 +57,7 @@ from . import parallel
 from .configs import ConfigError, add_config_arguments, get_config, to_dict
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
-__all__ = ["NonFiniteLoss", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key",
+__all__ = ["NonFiniteLoss", "Terminated", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key",
            "finetune_state", "table_legend"]
 
 # config fields that must match for --resume (the rest, e.g. logging or iteration counts, may change)
@@ -88,6 +90,25 @@ class NonFiniteLoss(RuntimeError):
         names = ", ".join(f"{k}={v}" for k, v in bad.items()) or "grad_norm"
         super().__init__(f"non-finite loss at iteration {step} ({phase}): {names}; stopped, last good checkpoint "
                          f"{checkpoint or '(none)'}")
+
+
+class Terminated(RuntimeError):
+    """SIGTERM reached the trainer: it stopped after the iteration in flight and checkpointed that state."""
+
+    def __init__(self, step: int, phase: str, checkpoint: str | None):
+        self.step, self.phase, self.checkpoint = step, phase, checkpoint
+        super().__init__(f"terminated (SIGTERM) after {step} iterations ({phase}); checkpoint {checkpoint or '(none)'}"
+                         f"; --resume continues from it")
+
+
+def _catch_sigterm(event: threading.Event):
+    """From now on SIGTERM sets `event` instead of ending the process, so that a run cut by `timeout` keeps the
+    state it reached (the training loop polls the event between iterations). -> restore(), which puts the earlier
+    handler back. Outside the main thread, where Python cannot install handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    earlier = signal.signal(signal.SIGTERM, lambda *_: event.set())
+    return lambda: signal.signal(signal.SIGTERM, earlier)
 
 
 def finetune_key(pretrain_key):
@@ -370,21 +391,25 @@ def run_json(resumed_from) -> dict:
 
 
 def run_training(cfg, out_dir=None, *, resume: bool = False, evaluate: bool | None = None, progress: bool = True,
-                 log=print) -> str | None:
+                 log=print, stop: threading.Event | None = None) -> str | None:
     """Build the data, pretrain, fine-tune (and evaluate); returns the final checkpoint's path. See the module
-    docstring. Raises NonFiniteLoss on a non-finite loss, CheckpointError on a resume config mismatch,
-    RunDirectoryBusy when another process trains in the run directory."""
+    docstring. stop: once set, the run ends after the iteration in flight with a checkpoint of that state and
+    raises Terminated (SIGTERM sets it; None: an event of the run's own). Raises NonFiniteLoss on a non-finite
+    loss, CheckpointError on a resume config mismatch, RunDirectoryBusy when another process trains in the run
+    directory."""
+    stop = threading.Event() if stop is None else stop
     parallel.maybe_initialize_distributed()
     evaluate = cfg.train.evaluate if evaluate is None else evaluate
     out = Path(out_dir) if out_dir is not None else Path("runs") / cfg.name
     latest = check_run_inputs(cfg, out, resume, evaluate, log)     # a refused run leaves no trace on disk
     if not parallel.is_main_process():
-        return _train(cfg, out, latest, resume, evaluate, progress, log)
+        return _train(cfg, out, latest, resume, evaluate, progress, log, stop)
     with RunDirectoryLock(out):     # a run training here now would have made the checks above stale: refused
-        return _train(cfg, out, latest, resume, evaluate, progress, log)
+        return _train(cfg, out, latest, resume, evaluate, progress, log, stop)
 
 
-def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool, log) -> str | None:
+def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool, log,
+           stop: threading.Event) -> str | None:
     from .build_dataset import build as build_dataset
     from .compile_timing import compile_timed, parse_xla_options
     from .fault_injection import poison_array
@@ -468,7 +493,8 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
                 raise NonFiniteLoss(it, name, {**losses, "grad_norm": m["grad_norm"]}, last_ckpt)
             bar.update(1, losses)
             over_budget = budget_s > 0 and t_run >= budget_s and it + 1 < end
-            if it == start or (it + 1) % tcfg.log_every == 0 or it + 1 == end or over_budget:
+            terminated = stop.is_set()
+            if it == start or (it + 1) % tcfg.log_every == 0 or it + 1 == end or over_budget or terminated:
                 rec = {"step": it, "phase": name, "iter": it - first,
                        **{f"loss/{k}": v for k, v in losses.items()}, **stats, "lr": m["lr"],
                        "grad_norm": m["grad_norm"],
@@ -481,6 +507,11 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
                     rec["low_level_steps_per_s"] = low_steps / t_run
                 jsonl.write(rec)
             done = it + 1
+            if terminated:      # a resumable checkpoint of this state (not the phase-end name), then out
+                jsonl.write({"step": it, "phase": name, "event": "terminated", "iterations_run": done - first})
+                bar.close()
+                raise Terminated(done, name, _save(ckdir, done, state, cfg, name, tcfg.keep_checkpoints)
+                                 if main_proc else None)
             if over_budget:
                 stopped_early = True
                 jsonl.write({"step": it, "phase": name, "event": "time_budget", "iterations_run": done - first,
@@ -511,6 +542,7 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
     if tcfg.compile_ahead and evaluate and main_proc:
         eval_future = pool.submit(_warm_up_eval, cfg)
     stopped = True
+    restore_sigterm = _catch_sigterm(stop)
     try:
         if phase == "pretrain" and step < P:
             t0 = time.perf_counter()
@@ -544,6 +576,7 @@ def _train(cfg, out: Path, latest, resume: bool, evaluate: bool, progress: bool,
             step = P + F
         stopped = False
     finally:
+        restore_sigterm()
         # a stopped run (non-finite loss, interrupt) does not wait for a background compile it will never use
         pool.shutdown(wait=not stopped, cancel_futures=True)
         bar.close()
@@ -617,7 +650,8 @@ def _exit_now(code: int) -> int:
 
 
 def main(argv=None) -> int:
-    """The CLI: 0 done, 2 a user error (one line on stderr, before any compilation), 3 a non-finite loss."""
+    """The CLI: 0 done, 2 a user error (one line on stderr, before any compilation), 3 a non-finite loss, 143 stopped
+    by SIGTERM (its state checkpointed)."""
     from .user_errors import USER_ERRORS, one_line
     args = _parser().parse_args(argv)
     try:
@@ -627,6 +661,9 @@ def main(argv=None) -> int:
     except NonFiniteLoss as e:
         print(f"error: {e}", file=sys.stderr)
         return _exit_now(3)
+    except Terminated as e:
+        print(f"stopped: {e}", file=sys.stderr)
+        return _exit_now(128 + signal.SIGTERM)
     except USER_ERRORS as e:     # raised before any background compile starts: a plain return
         print(f"error: {one_line(e)}", file=sys.stderr)
         return 2

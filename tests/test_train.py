@@ -19,6 +19,7 @@ Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (st
 fine-tuning iterations:
   ref     in-process, uninterrupted, a checkpoint after every iteration (and the initial state)
   budget  in-process, both phases cut by a tiny wall-clock budget after their first iteration
+  stopped in-process, its stop event (what SIGTERM sets) set from the start, then resumed in-process to the end
   killed  CLI, the same config from scratch, SIGKILLed as soon as its first mid-training checkpoint exists
   resumed CLI `--resume` of `killed`, with a NaN injected into the depth loss at pretraining iteration NAN_ITER
   dp2     ref's first fine-tuning step, from its pretrained checkpoint, on 2 (forced host) devices
@@ -34,6 +35,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -129,7 +131,7 @@ def _losses(rec: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    from experiments.train import run_training
+    from experiments.train import Terminated, run_training
     from p3nav_jax.checkpoint import list_checkpoints
     base = tmp_path_factory.mktemp("train")
     cache = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or base / "jax_cache")
@@ -152,6 +154,17 @@ def runs(tmp_path_factory):
         run_training(_cfg("train.pretrain_seconds=1e-6", "train.finetune_seconds=1e-6"), budget, evaluate=False,
                      progress=False, log=print)
     timings["budget"] = time.time() - t0
+    t0 = time.time()
+    stopped, stop = base / "stopped", threading.Event()
+    stop.set()
+    try:
+        run_training(_cfg(), stopped, evaluate=False, progress=False, log=quiet, stop=stop)
+        stop_exc = None
+    except Terminated as e:
+        stop_exc = e
+    stopped_records = _records(stopped)
+    run_training(_cfg(), stopped, resume=True, evaluate=False, progress=False, log=quiet)
+    timings["stopped"] = time.time() - t0
 
     # killed: SIGKILL as soon as the first checkpoint after an iteration exists
     t0 = time.time()
@@ -177,7 +190,8 @@ def runs(tmp_path_factory):
     timings["dp2"] = time.time() - t0
     print("run wall times (s):", timings)
     return {"ref": ref, "killed": killed, "at_kill": at_kill, "killed_records": killed_records, "resumed": p_res,
-            "dp2": base, "budget": budget, "budget_log": budget_out.getvalue()}
+            "dp2": base, "budget": budget, "budget_log": budget_out.getvalue(), "stopped": stopped,
+            "stop_exc": stop_exc, "stopped_records": stopped_records}
 
 
 # ---------------------------------------------------------------------------------------------- the runs
@@ -294,6 +308,41 @@ def test_time_budget_ends_each_phase_with_a_complete_checkpoint(runs):
     assert _ckpt(run, P_ITERS)["extra"]["iterations_run"] == 1
     assert _ckpt(run, P_ITERS + F_ITERS)["extra"]["iterations_run"] == 1
     assert "time budget" in runs["budget_log"]
+
+
+def test_stop_event_checkpoints_the_state_and_resume_finishes_the_run(runs):
+    """A set stop event (SIGTERM's doing in the CLI) ends the run after the iteration in flight with a checkpoint
+    of that state under its own iteration count; --resume from it ends exactly where the uninterrupted run does."""
+    from experiments.logging_utils import read_jsonl
+    from experiments.train import Terminated
+    run, e = runs["stopped"], runs["stop_exc"]
+    assert isinstance(e, Terminated) and (e.step, e.phase) == (1, "pretrain"), e
+    assert e.checkpoint.endswith("ckpt_00000001.safetensors") and "--resume" in str(e)
+    assert sorted(runs["stopped_records"]) == [0]
+    assert _losses(runs["stopped_records"][0]) == _losses(_records(runs["ref"])[0])
+    events = [r for r in read_jsonl(run / "train.jsonl") if r.get("event") == "terminated"]
+    assert [(r["phase"], r["iterations_run"]) for r in events] == [("pretrain", 1)]
+    end = P_ITERS + F_ITERS
+    assert sorted(_records(run)) == list(range(end))
+    for tree in ("params", "opt_state"):
+        fa, fb = _flat(_ckpt(run, end)[tree]), _flat(_ckpt(runs["ref"], end)[tree])
+        assert fa.keys() == fb.keys() and all(np.array_equal(fa[k], fb[k]) for k in fa), tree
+
+
+def test_sigterm_sets_the_stop_event_and_the_handler_comes_back():
+    import signal
+    from experiments.train import _catch_sigterm
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can be set only in the main thread")
+    before, event = signal.getsignal(signal.SIGTERM), threading.Event()
+    restore = _catch_sigterm(event)
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(100):                 # the handler runs in the main thread between bytecodes
+        if event.is_set():
+            break
+        time.sleep(0.01)
+    restore()
+    assert event.is_set() and signal.getsignal(signal.SIGTERM) == before
 
 
 def test_two_device_step_equals_one_device_step(runs):
