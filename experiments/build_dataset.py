@@ -44,7 +44,7 @@ from envs_mjx import episodes_io as eio
 from envs_mjx import instructions as I
 from envs_mjx import targets as T
 from experiments import map_semantics
-from experiments.configs import Config, ConfigError, add_config_arguments, get_config, to_dict
+from experiments.configs import Config, ConfigError, add_config_arguments, get_config, to_dict, with_later_fields
 from experiments.user_errors import check_output_dir, cli_main
 from p3nav_jax.checkpoint import config_differences
 
@@ -106,11 +106,11 @@ def dataset_dir(cfg: Config, parent=None) -> Path:
 def dataset_differences(root, config: dict, compare=CHECKPOINT_COMPARE) -> list[str]:
     """Fields (dotted, both values) where the dataset in `root` was built with other settings than `config` (a
     to_dict config, e.g. a checkpoint's) under the `compare` prefixes; [] when they agree."""
-    stored = ds.load_manifest(root).get("config", {})
+    stored = with_later_fields(ds.load_manifest(root).get("config", {}))
     if {"env", "data", "model"} <= set(stored):
         stored = data_sections(stored)      # a manifest written when more of `env` was stored keeps working
     return [d.replace("checkpoint=", "dataset=", 1) for d in
-            config_differences(stored, data_sections(config), compare=compare)]
+            config_differences(stored, data_sections(with_later_fields(config)), compare=compare)]
 
 
 # ----------------------------------------------------------------------------------- one house

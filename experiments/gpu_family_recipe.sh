@@ -9,7 +9,8 @@
 #   needs: .whl and .textmodel (the tokenizer files are enough: the tiny text encoder is random).
 #   FAMILIES ("SynRxR-CE SynREVERIE"), TRAIN_HOUSES (200), VAL_HOUSES (12), FINETUNE_S (60) per family,
 #   FINETUNE_ITERS (1200), LIMIT (270) per family: paper_gpu_run.sh's budget, the shared data build included in
-#   the first; SETS: more --set overrides after the recipe's own (gpu_graph_recipe.sh's SETS, BATCH, CKPT_EVERY).
+#   the first; SETS: more --set overrides after the recipe's own (gpu_graph_recipe.sh's SETS, BATCH, CKPT_EVERY);
+#   CONFIG (tiny-graph; small-graph: its 3-goal data), TEST_HOUSES (4) as in gpu_graph_recipe.sh.
 # RxR's paths have up to data.rxr_max_hops (12) hops: its rollouts get 14 planning steps in training and 20 in
 # the evaluation (tiny's 6 and 15 would end most episodes before their goal).
 set -u
@@ -21,8 +22,9 @@ for FAM in ${FAMILIES:-SynRxR-CE SynREVERIE}; do
   F=""
   [ "$FAM" = SynRxR-CE ] && F="--set train.finetune_max_steps=14 --set eval.max_steps_rxr=20"
   rm -rf "runs/gpu_family_$FAM"
-  CONFIG=tiny-graph RUN_NAME="gpu_family_$FAM" PRETRAIN_ITERS=0 FINETUNE_ITERS=${FINETUNE_ITERS:-1200} \
+  CONFIG=${CONFIG:-tiny-graph} RUN_NAME="gpu_family_$FAM" PRETRAIN_ITERS=0 FINETUNE_ITERS=${FINETUNE_ITERS:-1200} \
     FINETUNE_S=${FINETUNE_S:-60} TRAIN_HOUSES=${TRAIN_HOUSES:-200} VAL_HOUSES=${VAL_HOUSES:-12} \
+    TEST_HOUSES=${TEST_HOUSES:-4} \
     BASELINES=random,expert LIMIT=${LIMIT:-270} OUT="$OUT/$FAM" SETS="$R --set train.family=$FAM $F" \
     bash "$(dirname "$0")/paper_gpu_run.sh" 2>&1 | tail -40
   # one file per finished family (fewer files to copy back); the family still running stays as its files

@@ -19,7 +19,8 @@
 #          evaluation is then skipped, and gpu_graph_recipe.sh's learning curve includes that checkpoint).
 #   CONFIG (paper), NO_INSTALL (unset): for trying the script on a CPU (CONFIG=tiny NO_INSTALL=1).
 #   RUN_NAME (gpu_$CONFIG): the run folder under runs/ (another name: a run apart from the preset's).
-#   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES (16, 2).
+#   PRETRAIN_S, FINETUNE_S (default 60, 40): the phases' time budgets; TRAIN_HOUSES, VAL_HOUSES, TEST_HOUSES
+#          (16, 2, 1).
 #   PRETRAIN_ITERS (default 5000): 0 skips pretraining and its compile (the model is fine-tuned from its
 #          initialisation: for a LIMIT too short for both compiles; say so beside its figures).
 #   FINETUNE_ITERS (default 2000): 0 skips fine-tuning and its compile; with PRETRAIN_ITERS=0 as well the
@@ -51,7 +52,8 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 . "$(dirname "$0")/gpu_common.sh"
 gpu_install || exit 1
-D="--set data.train_houses=${TRAIN_HOUSES:-16} --set data.val_unseen_houses=${VAL_HOUSES:-2} --set data.test_unseen_houses=1"
+D="--set data.train_houses=${TRAIN_HOUSES:-16} --set data.val_unseen_houses=${VAL_HOUSES:-2}"
+D="$D --set data.test_unseen_houses=${TEST_HOUSES:-1}"
 gpu_build_data "$OUT/build.log" $D ${SETS:-} || exit 1
 gpu_xla_env
 RUN=$PWD/runs/${RUN_NAME:-gpu_$CONFIG}

@@ -54,7 +54,7 @@ from p3nav_jax.checkpoint import (CheckpointError, latest_checkpoint, latest_int
                                   load_checkpoint, read_config, save_checkpoint)
 
 from . import parallel
-from .configs import ConfigError, add_config_arguments, get_config, to_dict
+from .configs import ConfigError, add_config_arguments, get_config, to_dict, with_later_fields
 from .logging_utils import JsonlLog, Progress, code_version, format_losses, plot_curves, read_jsonl
 
 __all__ = ["NonFiniteLoss", "Terminated", "run_training", "with_earlier", "main", "RESUME_COMPARE", "finetune_key",
@@ -161,7 +161,7 @@ def _save(ckdir, step, state, cfg, phase, keep, iterations_run=None):
 
 def _check_resume_config(stored: dict, cfg) -> None:
     from p3nav_jax.checkpoint import config_differences
-    diffs = config_differences(stored, to_dict(cfg), compare=RESUME_COMPARE)
+    diffs = config_differences(with_later_fields(stored), to_dict(cfg), compare=RESUME_COMPARE)
     if diffs:
         raise CheckpointError("cannot resume: the checkpoint was written with a different config:\n  "
                               + "\n  ".join(diffs))

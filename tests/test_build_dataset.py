@@ -92,6 +92,22 @@ def test_second_build_is_a_no_op(built):
     assert (built / ds.MANIFEST).stat().st_mtime_ns == before
 
 
+def test_a_manifest_from_before_a_later_field_has_its_earlier_value(built, tmp_path):
+    """A dataset whose manifest predates data.min_goals_per_start (the key absent) was built as value 1 builds:
+    it has the settings of a config with 1 and differs from one with 2 (configs.LATER_FIELDS)."""
+    import shutil
+    from experiments.configs import to_dict
+    old = tmp_path / "old"
+    shutil.copytree(built, old)
+    m = json.loads((old / ds.MANIFEST).read_text())
+    del m["config"]["data"]["min_goals_per_start"]
+    (old / ds.MANIFEST).write_text(json.dumps(m))
+    assert bd.dataset_differences(old, to_dict(CFG), compare=None) == []
+    strict = dataclasses.replace(CFG, data=dataclasses.replace(CFG.data, min_goals_per_start=2))
+    assert bd.dataset_differences(old, to_dict(strict), compare=None) == [
+        "data.min_goals_per_start: dataset=1, expected=2"]
+
+
 def test_config_hash_tracks_data_sections():
     h = bd.config_hash(CFG)
     assert bd.config_hash(dataclasses.replace(CFG, optim=dataclasses.replace(CFG.optim, lr=1.0))) == h

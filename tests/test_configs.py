@@ -54,10 +54,14 @@ def test_tiny_graph_is_tiny_on_the_navigation_graph():
 def test_small_graph_lets_only_the_instruction_tell_goals_apart():
     """small-graph (issue 40's GPU preset): tiny-graph's perception, evaluation and schedule, a wider planner, and
     data whose starts each lead to several goals with disjoint success regions (goals of a start at least twice the
-    success radius apart along the floor), so a language-blind walker reaches at most one goal of a start."""
+    success radius apart along the floor, and no start with fewer), so a language-blind walker reaches at most one
+    goal of a start: at most a third of any split."""
     g, s = get_config("tiny-graph"), get_config("small-graph")
     assert (s.env.mode, s.env.candidates, s.eval.discrete, s.train.pretrain_iters) == ("discrete", "graph", "all", 0)
     assert s.data.r2r_goals_per_start >= 3 and s.data.goal_separation >= 2 * s.env.success_distance
+    assert s.data.min_goals_per_start == s.data.r2r_goals_per_start == s.data.rxr_goals_per_start
+    counts = (s.data.r2r_paths_train, s.data.r2r_paths_val_seen, s.data.r2r_paths_unseen)
+    assert all(n % s.data.r2r_goals_per_start == 0 for n in counts)      # no group cut short by a path count
     assert s.env.scene.min_rooms > g.env.scene.max_rooms and s.model.d_model == 4 * g.model.d_model
     perception = ("backbone_widths", "bev_size", "depth_bins", "num_object_queries", "num_scene_queries")
     assert all(getattr(s.model, f) == getattr(g.model, f) for f in perception)

@@ -426,6 +426,19 @@ def test_logging_utils(tmp_path):
     assert isinstance(code_version(), str) and code_version(tmp_path) == "unknown"
 
 
+def test_a_run_from_before_a_later_field_resumes():
+    """A run directory's config written before data.min_goals_per_start existed resumes under the field's
+    earlier-behaviour value (configs.LATER_FIELDS) and is refused under another."""
+    from experiments.configs import to_dict
+    from experiments.train import _check_resume_config
+    from p3nav_jax.checkpoint import CheckpointError
+    stored = to_dict(_cfg())
+    del stored["data"]["min_goals_per_start"]
+    _check_resume_config(stored, _cfg())
+    with pytest.raises(CheckpointError, match="data.min_goals_per_start"):
+        _check_resume_config(stored, _cfg("data.min_goals_per_start=2"))
+
+
 def test_cli_config_errors_exit_2_without_touching_disk(tmp_path, capsys):
     from experiments.train import main
     out = tmp_path / "run"

@@ -14,12 +14,12 @@ from envs_mjx.config import AgentConfig, DataConfig, EnvConfig, RenderConfig, Sc
 from p3nav_jax.config import ModelConfig, OptimConfig, PredictorConfig
 
 from .checks import check_config
-from .overrides import ConfigError, apply_overrides, from_dict, to_dict, valid_keys
+from .overrides import ConfigError, apply_overrides, from_dict, to_dict, valid_keys, with_later_fields
 from .train_config import TrainConfig
 from .eval_config import EvalConfig
 
 __all__ = ["Config", "ConfigError", "get_config", "register", "list_configs", "apply_overrides", "to_dict",
-           "from_dict", "valid_keys", "derive", "add_config_arguments", "check_config"]
+           "from_dict", "valid_keys", "derive", "add_config_arguments", "check_config", "with_later_fields"]
 
 
 @dataclass(frozen=True)
@@ -174,14 +174,20 @@ def small_graph() -> Config:
     trained with the planner (train.finetune_modules), dropout 0.1, the goal-distance head at weight 1; perception
     stays `tiny`'s, at its initialisation (no pretraining). Data: houses of 5-8 rooms (tiny's 3-4 leave too few
     places for a path of 5-7 viewpoints to end: another path of a house ended within 3 m of a goal 29 % of the time,
-    16 % in these) with the default scene's slots, and 3 goals per start at least 6 m apart along the floor, so no
-    stopping point lies within the 3 m success radius of two goals of a start and a language-blind walker can reach
-    at most one of them. 240 training houses (3,822 episodes, 3,568 sharing a start with another goal), 12
-    val_unseen houses (384 episodes). Fine-tuning at batch 64, physics at 2 solver iterations (teleporting moves).
-    One H100 (2026-12-25, experiments/results/2026-12-25_h100_tiny-graph, run 2; 688 iterations in a 130 s budget,
-    seed 0): SynR2R val_unseen SR 41.1 [35.9, 46.1], shuffled instructions 24.7, same-start instructions 17.1
-    against 39.9 on those episodes; random 5.5, expert 100. Not a CPU preset: one fine-tuning iteration at batch
-    64 is some 10 s on 2 cores."""
+    16 % in these) with the default scene's slots; every start kept leads to exactly 3 goals at least 6 m apart
+    along the floor (data.min_goals_per_start; the path counts are multiples of 3), so no stopping point lies
+    within the 3 m success radius of two goals of a start and a language-blind walker succeeds on at most a third
+    of the episodes of any split. 240 training houses (3,306 episodes, 551 starts, in 195 of the houses), 12
+    val_unseen houses (306 episodes). Fine-tuning at batch 64, physics at 2 solver iterations (teleporting moves).
+    One H200 (2026-12-25, experiments/results/2026-12-25_h200_small-graph, run B's checkpoint at 700 of 1,050
+    planned iterations, seed 0): SynR2R val_unseen SR 33.7 [28.4, 38.6], shuffled instructions 18.6, same-start
+    instructions 19.0; random 3.9, expert 100; val_seen SR 53.1, shuffled 13.5. With starts of 1-3 goals (the
+    earlier data: --set data.min_goals_per_start=1 data.r2r_paths_train=8 data.r2r_paths_val_seen=2
+    data.r2r_paths_unseen=16 data.rxr_goals_per_start=2 data.rxr_paths_train=4 data.rxr_paths_val_seen=1
+    data.rxr_paths_unseen=3 data.test_unseen_houses=1; a blind walker could reach 45-53 %) one H100 gave SR 41.1
+    [35.9, 46.1], shuffled 24.7, same-start 17.1 against 39.9 after 688 iterations (experiments/results/
+    2026-12-25_h100_tiny-graph, run 2). Not a CPU preset: one fine-tuning iteration at batch 64 is some 10 s on 2
+    cores."""
     t = tiny_graph()
     return derive(t, "small-graph",
                   env=dict(scene=dataclasses.replace(t.env.scene, min_rooms=5, max_rooms=8, max_boxes=320,
@@ -189,8 +195,10 @@ def small_graph() -> Config:
                            agent=dataclasses.replace(t.env.agent, solver_iterations=2)),
                   model=dict(d_model=128, n_heads=8, ffn_dim=256, isg_layers=2, pfe_layers=2, gmc_layers=2,
                              text_hidden=128, text_heads=4, text_intermediate=256, dropout=0.1),
-                  data=dict(train_houses=240, val_unseen_houses=12, test_unseen_houses=1, r2r_goals_per_start=3,
-                            goal_separation=6.0),
+                  data=dict(train_houses=240, val_unseen_houses=12, test_unseen_houses=4, r2r_goals_per_start=3,
+                            rxr_goals_per_start=3, min_goals_per_start=3, goal_separation=6.0,
+                            r2r_paths_train=9, r2r_paths_val_seen=3, r2r_paths_unseen=18,
+                            rxr_paths_train=6, rxr_paths_val_seen=3, rxr_paths_unseen=6),
                   train=dict(finetune_batch=64, finetune_modules=("planner", "text"), goal_dist_weight=1.0,
-                             finetune_iters=1200, ckpt_every=300, keep_checkpoints=20, log_every=25),
+                             finetune_iters=1050, ckpt_every=350, keep_checkpoints=20, log_every=25),
                   eval=dict(batch_size=64, max_episodes=0))

@@ -5,6 +5,7 @@ wrong type fails loudly at start-up instead of silently training the wrong model
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import types
@@ -154,6 +155,29 @@ def _tuples_to_lists(value):
 def to_dict(cfg) -> dict:
     """Plain nested dict (tuples turned into lists, i.e. what a JSON round trip gives) for JSON and checkpoints."""
     return _tuples_to_lists(dataclasses.asdict(cfg))
+
+
+# Fields added after configs were first stored (run directories, checkpoints, dataset manifests), each with the
+# value that reproduces what was built or trained before it existed. A stored config without such a field is read
+# as holding that value (`with_later_fields`), so an earlier run still resumes and an earlier dataset is still
+# found to have the settings asked for. A field whose default changed behaviour has no entry: a stored config
+# without it does differ.
+LATER_FIELDS = {"data.min_goals_per_start": 1}
+
+
+def with_later_fields(stored: dict) -> dict:
+    """A copy of the to_dict config `stored` with each LATER_FIELDS key it lacks set to its earlier-behaviour
+    value, where the key's section is stored at all (a partial config, e.g. a manifest's data sections, stays
+    partial)."""
+    out = copy.deepcopy(stored)
+    for key, value in LATER_FIELDS.items():
+        *sections, leaf = key.split(".")
+        node = out
+        for name in sections:
+            node = node.get(name) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf not in node:
+            node[leaf] = value
+    return out
 
 
 def _lists_to_tuples(annotation, value):
