@@ -11,12 +11,14 @@ SR of those same episodes beside it in the JSON (None where the split has none).
 at the checkpoint's iteration as train.jsonl logged it (seconds since the run started: data loading and compiles
 included), the last logged record at or before the checkpoint's step. A checkpoint that ends a phase cut by its
 time budget is named by the phase's planned end; `phase_iterations` says the iterations its phase really ran up to
-the checkpoint. Keep the checkpoints with train.keep_checkpoints (and write them with train.ckpt_every) when the
-curve is wanted.
+the checkpoint; `checkpoint` is its path relative to the run directory (the JSON stays true when the folder is
+copied off the machine that trained). Keep the checkpoints with train.keep_checkpoints (and write them with
+train.ckpt_every) when the curve is wanted.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -86,7 +88,7 @@ def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
         ran = info["iterations_run"]
         start = cfg.train.pretrain_iters if phase == "finetune" else 0     # global numbering: fine-tuning from P
         point = {"step": step, "phase": phase, "phase_iterations": max(step - start, 0) if ran is None else ran,
-                 "elapsed_s": rec["elapsed"], "checkpoint": path}
+                 "elapsed_s": rec["elapsed"], "checkpoint": os.path.relpath(path, run)}
         point.update(curve_point(cfg, params, prep, split))
         out["points"].append(point)
         out["episodes"] = point["n"]

@@ -671,6 +671,8 @@ def test_learning_curve_evaluates_every_checkpoint(runs, prep, params, tmp_path,
     assert [p["step"] for p in out["points"]] == [P, P + 5, P + 40]
     assert [p["phase_iterations"] for p in out["points"]] == [0, 5, 3]
     assert [p["elapsed_s"] for p in out["points"]] == [100.0, 104.0, 106.0]
+    assert [p["checkpoint"] for p in out["points"]] == [f"checkpoints/ckpt_{s:08d}.safetensors" for s in
+                                                        (P, P + 5, P + 40)]
     assert all(p["sr"] == pytest.approx(want) and 0 <= p["sr_shuffled"] <= 1 for p in out["points"])
     # same-start: the donors of the episodes that have one; the own-instruction SR of exactly those episodes
     kept, _ = EV._shuffled_episodes(CFG, prep, "SynR2R-CE", "same_start")
