@@ -341,27 +341,28 @@ def _goals_by_start(eps) -> dict:
     return goals
 
 
-def shared_starts(eps) -> tuple[int, int]:
-    """(episodes whose start viewpoint is the start of another goal's episode in the same house, distinct starts):
-    data.r2r_goals_per_start at work. The instructions of one path share their start and goal, so they count only
-    with a second goal."""
-    goals = _goals_by_start(eps)
+def shared_starts(goals: dict) -> tuple[int, int]:
+    """(episodes whose start viewpoint is the start of another goal's episode in the same house, distinct starts)
+    of a split's `_goals_by_start`: data.r2r_goals_per_start at work. The instructions of one path share their
+    start and goal, so they count only with a second goal."""
     return sum(sum(g.values()) for g in goals.values() if len(g) > 1), len(goals)
 
 
-def blind_reachable(eps) -> int:
+def blind_reachable(goals: dict) -> int:
     """Episodes a language-blind policy can succeed on at most, when the goals of a start are at least twice the
     success radius apart (data.goal_separation >= 2 env.success_distance: no stopping point succeeds for two of
     them): such a policy takes one route from a start pose whatever the instruction (a start's goals share its
-    heading), so per start only the episodes of one goal; summed over starts, the largest such count."""
-    return sum(max(g.values()) for g in _goals_by_start(eps).values())
+    heading), so per start only the episodes of one goal; summed over the starts of a split's `_goals_by_start`,
+    the largest such count."""
+    return sum(max(g.values()) for g in goals.values())
 
 
 def _split_stats(eps, role_houses: int) -> dict:
     if not eps:
         return {"houses": role_houses, "episodes": 0}
-    shared, starts = shared_starts(eps)
-    blind = blind_reachable(eps)
+    goals = _goals_by_start(eps)
+    shared, starts = shared_starts(goals)
+    blind = blind_reachable(goals)
     geo = np.array([e.geodesic_distance for e in eps])
     length = np.array([e.extra["info"]["path_length"] for e in eps])
     words = np.array([I.word_count(e.instruction_text) for e in eps])
