@@ -15,6 +15,12 @@ options: with cheap code generation for the training runs this file took longer 
 program alone its results move away from the reference's by more than the sharding does (some 6e-4 relative on
 the first loss, 3e-3 on the gradient norm, sign flips of AdamW's first update on near-zero gradients).
 
+Physics: the kinematic agent (env.physics=kinematic). The trainer, its checkpoints, resume, budgets and the
+2-device sharding do not depend on the physics, and the fine-tuning step still walks its decisions through the
+same executor (`envs_mjx.agent_env`) in continuous mode; MJX's step compiled and run is tests/test_env.py's (random
+walk, move_to, the kinematic agent against MJX). With MJX here the file took 390 s alone instead of 310 s
+(2 idle cores, empty compile cache, 2026-12-25; the reference run 257 s instead of 192 s).
+
 Runs (module fixture `runs`), all `tiny` with P_ITERS pretraining iterations (stage 1 for the first) and F_ITERS
 fine-tuning iterations:
   ref     in-process, uninterrupted, a checkpoint after every iteration (and the initial state)
@@ -46,7 +52,8 @@ ROOT = Path(__file__).resolve().parent.parent
 P_ITERS, F_ITERS = 4, 2
 OVERRIDES = [f"train.pretrain_iters={P_ITERS}", "train.perception_iters=1", f"train.finetune_iters={F_ITERS}",
              "train.pretrain_max_steps=3", "train.finetune_max_steps=3", "train.max_hops=2", "train.ckpt_every=1",
-             "train.keep_checkpoints=20", "train.log_every=1", f"train.data_root={ROOT / 'data'}"]
+             "train.keep_checkpoints=20", "train.log_every=1", "env.physics=kinematic",
+             f"train.data_root={ROOT / 'data'}"]
 NAN_ITER, NAN_TERM = 3, "depth"      # a pretraining iteration: the resumed run needs the pretraining program only
 PERCEPTION = ("backbone", "bev_encoder", "object_decoder", "map_decoder")
 
