@@ -3,6 +3,7 @@ keeps unseen houses out of training, and its stored targets load into the jitted
 import dataclasses
 import json
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -90,6 +91,23 @@ def test_second_build_is_a_no_op(built):
     before = (built / ds.MANIFEST).stat().st_mtime_ns
     assert bd.build(CFG, built.parent, workers=1, progress=False) == built
     assert (built / ds.MANIFEST).stat().st_mtime_ns == before
+
+
+def test_a_second_builder_of_the_folder_waits_for_the_first(built):
+    """Two builders of one folder (two test workers or trainers on one fresh data root): the second waits on the
+    first's lock, then finds the folder up to date; here the test holds the lock of the built folder."""
+    done = threading.Event()
+
+    def second():
+        bd.build(CFG, built.parent, workers=1, progress=False)
+        done.set()
+
+    with bd.build_lock(built):
+        t = threading.Thread(target=second, daemon=True)
+        t.start()
+        assert not done.wait(1.0), "the second build did not wait for the lock"
+    assert done.wait(60), "the second build did not go on once the lock was free"
+    t.join()
 
 
 def test_a_manifest_from_before_a_later_field_has_its_earlier_value(built, tmp_path):
