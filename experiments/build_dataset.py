@@ -8,8 +8,8 @@ split in the VLN-CE format, one picture per family, and a manifest with statisti
 
 Atomic and resumable: everything is built in `data/.NAME.build-<hash>/` (per-file atomic writes, so an
 interrupted build resumes there, keeping finished houses and embedded texts) and renamed to `data/NAME`
-at the end. One build of a folder at a time: a second process building the same folder (two trainers or test
-workers on one fresh data root) waits on `data/.NAME.lock` and then finds it up to date. A build that would leave a split of some family without episodes fails before anything is renamed
+at the end. One build in a data root at a time (an flock on `data/` itself): a second process building the same
+folder (two trainers or test workers on one fresh data root) waits, then finds it up to date. A build that would leave a split of some family without episodes fails before anything is renamed
 into place. The hash covers the config sections that shape the data (`data_sections`: env.scene, the agent's size
 and action step, data with its episode_seed, the model's BEV / waypoint / latent sizes and, for a random text
 encoder, its sizes) and the source files that generate it, so a rerun with the same config and code only prints the summary.
@@ -504,22 +504,22 @@ def build(cfg: Config, out_root="data", workers: int | None = None, force: bool 
         n = cfg.data.train_houses + cfg.data.val_unseen_houses + cfg.data.test_unseen_houses
         workers = 1 if n <= 12 else min(2, os.cpu_count() or 1)
     final = dataset_dir(cfg, out_root)
-    with build_lock(final):
+    with build_lock(out_root):
         return _build_unlocked(cfg, out_root, final, workers, force, progress, rebuild_stale)
 
 
 @contextlib.contextmanager
-def build_lock(final: Path):
-    """Hold the exclusive lock of building dataset folder `final` (an flock on its sibling `.NAME.lock`, released
-    when the process ends however it ends): two processes building one folder at once would write the same
-    build folder and rename it twice."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    with open(final.parent / f".{final.name}.lock", "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+def build_lock(out_root: Path):
+    """Hold the exclusive lock of building in data root `out_root` (an flock on the folder itself, so nothing is
+    left on disk; released when the process ends however it ends): two processes building one dataset at once
+    would write the same build folder and rename it twice."""
+    out_root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out_root, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)                    # closing the only descriptor releases the lock
 
 
 def _build_unlocked(cfg: Config, out_root: Path, final: Path, workers: int, force: bool, progress: bool,

@@ -102,7 +102,7 @@ def test_a_second_builder_of_the_folder_waits_for_the_first(built):
         bd.build(CFG, built.parent, workers=1, progress=False)
         done.set()
 
-    with bd.build_lock(built):
+    with bd.build_lock(built.parent):
         t = threading.Thread(target=second, daemon=True)
         t.start()
         assert not done.wait(1.0), "the second build did not wait for the lock"
