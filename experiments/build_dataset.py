@@ -9,8 +9,8 @@ split in the VLN-CE format, one picture per family, and a manifest with statisti
 Atomic and resumable: everything is built in `data/.NAME.build-<hash>/` (per-file atomic writes, so an
 interrupted build resumes there, keeping finished houses and embedded texts) and renamed to `data/NAME`
 at the end. One build in a data root at a time (an flock on `data/` itself): a second process building the same
-folder (two trainers or test workers on one fresh data root) waits, then finds it up to date. A build that would leave a split of some family without episodes fails before anything is renamed
-into place. The hash covers the config sections that shape the data (`data_sections`: env.scene, the agent's size
+folder (two trainers or test workers on one fresh data root) waits, then finds it up to date. A build that would
+leave a split of some family without episodes fails before anything is renamed into place. The hash covers the config sections that shape the data (`data_sections`: env.scene, the agent's size
 and action step, data with its episode_seed, the model's BEV / waypoint / latent sizes and, for a random text
 encoder, its sizes) and the source files that generate it, so a rerun with the same config and code only prints the summary.
 

@@ -33,8 +33,8 @@ def tiny_params(tiny):
 # The files that compile whole programs, dearest first (worker-seconds on 2 idle cores, empty compile cache,
 # experiments/results/2026-12-22_cpu_suite/NOTES.md). `make test` hands whole files to its 2 workers in
 # collection order (`--dist loadfile --no-loadscope-reorder`); xdist's default order, by number of tests, put
-# the one-test over-fitting file (~200 s) last, where one worker ran it alone while the other sat idle. Dearest
-# first is the longest-processing-time rule: the many cheap files fill in behind.
+# the one-test over-fitting file (~200 s) last, where one worker could be left running it after the other had run
+# out of files. Dearest first is the longest-processing-time rule: the many cheap files fill in behind.
 DEAREST_FIRST = ("test_train.py", "test_finetune_refill.py", "test_planner_overfit.py", "test_pretrain_layout.py",
                  "test_env.py", "test_evaluate.py", "test_learning.py", "test_model.py", "test_layers.py",
                  "test_perception.py", "test_planner.py", "test_render.py")
