@@ -43,7 +43,7 @@ import numpy as np
 from .user_errors import UserError
 
 __all__ = ["MODES", "SHUFFLED_SUFFIX", "SUFFIXES", "parse_instructions", "derangement_within_houses", "path_key",
-           "start_key", "goals_far", "shared_start", "shuffle_episodes", "row_name", "file_tag"]
+           "start_key", "goals_far", "shared_start", "shuffle_episodes", "start_goal_choice", "row_name", "file_tag"]
 
 MODES = ("true", "shuffled", "same_start")
 PERMUTATION_TRIES = 16      # permutations drawn per house before per-episode draws (derangement_within_houses)
@@ -160,6 +160,44 @@ def goals_far(episodes: list, min_distance: float) -> np.ndarray | None:
                                 for k in ("field", "field_origin", "field_resolution")), goals))
         far[np.ix_(idx, idx)] = d > min_distance
     return far
+
+
+def start_goal_choice(episodes: list, records: list[dict], radius: float) -> dict:
+    """How a row's successes split into walking to one of the start's goals and choosing the instructed one.
+
+    episodes: the HostEpisodes of the row; records: its per-episode records (`evaluate`'s, keyed by 'episode_id',
+    with 'path' (T, >= 2) world positions, 'stopped' and 'metrics'['sr']); radius: env.success_distance.
+    An episode REACHES when it stopped within `radius` geodesic metres of the goal of some episode of its house
+    and start viewpoint (its own included; read from that episode's geodesic field at the end position). With
+    several goals per start (data.r2r_goals_per_start) SR = reached x chose:
+    -> {'reached': share of episodes that reach, 'chose': SR / reached (the instructed goal among the reached
+    ones; None when none reached), 'goals_per_start': mean count of distinct goals of an episode's start (a
+    language-blind walker that reaches picks the instructed one with about 1 / that), 'n': episodes}."""
+    import jax
+    from envs_mjx.navgraph import geodesic_lookup
+    by_id = {str(r["episode_id"]): r for r in records}
+    keys = [(e.scene_id, start_key(e)) for e in episodes]
+    groups: dict = {}
+    for i, k in enumerate(keys):
+        groups.setdefault(k, []).append(i)
+    lookup = jax.vmap(geodesic_lookup, in_axes=(0, 0, 0, None))
+    reached, success, goals = [], [], []
+    for i, e in enumerate(episodes):
+        rec = by_id[str(e.episode_id)]
+        mates = [episodes[j].arrays for j in groups[keys[i]]]
+        goals.append(len({tuple(np.round(np.asarray(a.goal_xy, np.float64), 3)) for a in mates}))
+        success.append(float(rec["metrics"]["sr"]))
+        path = np.asarray(rec["path"])
+        if not rec["stopped"] or len(path) == 0:
+            reached.append(False)
+            continue
+        end = np.asarray(path[-1, :2], np.float32)
+        d = np.asarray(lookup(*(np.stack([np.asarray(getattr(a, k), np.float32) for a in mates])
+                                for k in ("field", "field_origin", "field_resolution")), end))
+        reached.append(bool((d <= radius).any()))       # metrics.within_success's inclusive rule
+    r = float(np.mean(reached)) if episodes else 0.0
+    return {"reached": r, "chose": float(np.mean(success)) / r if r > 0 else None,
+            "goals_per_start": float(np.mean(goals)) if goals else 0.0, "n": len(episodes)}
 
 
 def shuffle_episodes(episodes: list, seed: int, min_goal_distance: float = 0.0,

@@ -1,10 +1,13 @@
 """Validation SR against training wall time: every checkpoint of a run directory evaluated on one split, with its
-true, shuffled and same-start instructions, through one compiled rollout program (the parameters are its argument).
+true, shuffled and same-start instructions, through one compiled rollout program (the parameters are its argument),
+and how the true row's successes split into reaching one of the start's goals and choosing the instructed one
+(`instruction_shuffle.start_goal_choice`).
 
     python -m experiments.learning_curve --config NAME --run runs/NAME [--split val_unseen] [--set KEY=VALUE ...]
 
 Writes {run}/learning_curve.json ({"points": [{step, phase, phase_iterations, elapsed_s, sr, sr_ci, spl, ne,
-sr_shuffled, sr_same_start, sr_true_same_start, ...}], "split", "episodes", ...}) after each checkpoint
+sr_shuffled, sr_same_start, sr_true_same_start, reached_start_goal, chose_instructed, goals_per_start, ...}],
+"split", "episodes", ...}) after each checkpoint
 (atomically, so a cut run keeps the points it has) and {run}/learning_curve.png (SR, shuffled and same-start SR, in
 %, against elapsed seconds). Same-start: donors from the episode's own start (`instruction_shuffle`), with the true
 SR of those same episodes beside it in the JSON (None where the split has none). elapsed_s is the run's wall clock
@@ -59,7 +62,17 @@ def curve_point(cfg, params, prep, split: str) -> dict:
         ids = {r["episode_id"] for r in recs[(rows["same_start"], label)]}
         own = [r["metrics"]["sr"] for r in recs[(rows["true"], label)] if r["episode_id"] in ids]
         point.update(sr_same_start=same["sr"], sr_true_same_start=float(np.mean(own)), n_same_start=same["n"])
+    choice = IS.start_goal_choice(E._family_episodes(cfg, prep, E.D.canonical_family("r2r")),
+                                  recs[(rows["true"], label)], cfg.env.success_distance)
+    point.update(reached_start_goal=choice["reached"], chose_instructed=choice["chose"],
+                 goals_per_start=choice["goals_per_start"])
     return point
+
+
+def _choice_text(point: dict) -> str:
+    q = point["chose_instructed"]
+    return (f"  reached a goal of the start {100 * point['reached_start_goal']:.1f}, the instructed one of those "
+            + ("-" if q is None else f"{100 * q:.1f}") + f" ({point['goals_per_start']:.1f} goals per start)")
 
 
 def _same_start_text(point: dict) -> str:
@@ -96,7 +109,8 @@ def run_curve(cfg, run: Path, split: str = "val_unseen", prepared=None) -> dict:
         print(f"step {step:>7} ({point['phase']} iteration {point['phase_iterations']}, "
               f"{point['elapsed_s']:.0f} s): SR {100 * point['sr']:.1f} "
               f"[{100 * point['sr_ci'][0]:.1f}, {100 * point['sr_ci'][1]:.1f}]  shuffled "
-              f"{100 * point['sr_shuffled']:.1f}" + _same_start_text(point) + f"  ({point['eval_seconds']:.1f} s)",
+              f"{100 * point['sr_shuffled']:.1f}" + _same_start_text(point) + _choice_text(point)
+              + f"  ({point['eval_seconds']:.1f} s)",
               flush=True)
     curve = [{"phase": "val", "step": p["elapsed_s"], "sr/true": 100 * p["sr"],
               "sr/shuffled": 100 * p["sr_shuffled"],

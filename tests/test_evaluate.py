@@ -18,6 +18,7 @@ from experiments import ablate as AB
 from experiments import build_dataset as bd
 from experiments.user_errors import UserError, cli_main
 from experiments import evaluate as EV
+from experiments import instruction_shuffle as IS
 from experiments import eval_data as D
 from experiments import eval_policies as EP
 from experiments import rollout as R
@@ -680,6 +681,13 @@ def test_learning_curve_evaluates_every_checkpoint(runs, prep, params, tmp_path,
     own = np.mean([r["metrics"]["sr"] for r in runs[("model", "SynR2R-CE")][1] if r["episode_id"] in ids])
     assert ids and all(p["n_same_start"] == len(ids) and 0 <= p["sr_same_start"] <= 1
                        and p["sr_true_same_start"] == pytest.approx(own) for p in out["points"])
+    # the true row's successes split into reaching a goal of the start and choosing the instructed one
+    choice = IS.start_goal_choice(EV._family_episodes(CFG, prep, "SynR2R-CE"), runs[("model", "SynR2R-CE")][1],
+                                  CFG.env.success_distance)
+    assert choice["reached"] >= want and choice["goals_per_start"] >= 1
+    assert all(p["reached_start_goal"] == pytest.approx(choice["reached"]) and p["goals_per_start"]
+               == choice["goals_per_start"] and (p["chose_instructed"] is None) == (choice["chose"] is None)
+               for p in out["points"])
     assert json.loads((run / "learning_curve.json").read_text()) == json.loads(json.dumps(out))
     assert cv2.imread(str(run / "learning_curve.png")) is not None
     empty = tmp_path / "empty"

@@ -14,10 +14,11 @@
 6. train.finetune_modules: with 'text' among the trained modules the rollout's CE carries a gradient into the text
    encoder (finite, not all zero) and the rollout itself is unchanged; an invalid module list is a one-line error.
 
-Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run)
-and finetune_max_steps 2 keep each of the three rollout programs small (forward only, XLA's cheap code
-generation: the refill rollout, the R = 0 one and the one before refilling), and each is traced and compiled once
-however often it runs (`_program`); the gradient is the fourth program.
+Cost: env.mode=discrete (the agent teleports along the navigation graph: no MJX walking loop to compile or run),
+the kinematic agent (env.physics=kinematic: refilling is bookkeeping over slots, the same for either physics, and
+MJX's solver leaves the programs), and finetune_max_steps 2 keep each of the three rollout programs small
+(forward only, XLA's cheap code generation: the refill rollout, the R = 0 one and the one before refilling), and
+each is traced and compiled once however often it runs (`_program`); the gradient is the fourth program.
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ RTOL, ATOL = 1e-4, 1e-5
 
 def _cfg(*extra):
     from experiments.configs import get_config
-    return get_config("tiny", ["env.mode=discrete", f"train.finetune_max_steps={MAX_STEPS}",
+    return get_config("tiny", ["env.mode=discrete", "env.physics=kinematic", f"train.finetune_max_steps={MAX_STEPS}",
                                f"train.data_root={ROOT / 'data'}", *extra])
 
 

@@ -11,11 +11,15 @@ SR of 90 % needs the instruction.
 
 Every iteration runs all N_EPISODES episodes twice (teacher and student forcing, train.finetune_batch =
 N_EPISODES); the student's sampled success rate (metric sr_student) over the last WINDOW iterations must reach
-MIN_SR. One compiled fine-tuning step (`make_train.compiled_steps`), ITERS iterations.
+MIN_SR. One compiled fine-tuning step (`make_train.compiled_steps`), ITERS iterations. The kinematic agent
+(env.physics=kinematic): in discrete mode the agent teleports along the graph either way, and without MJX's
+solver in the program the step compiles in some 10 s less (2 idle cores: 55 s instead of 66 s with the trace).
 
-Measured (2-core CPU shared with the suite, 2026-12-22): the 8 episodes are 4 pairs sharing a start; sr_student
-0.12 for the first 60 iterations, then 0.75-1.0 (1.0 from iteration 90 in most samples); ce_teacher 1.23 -> 0.009;
-520 s with the compile on the loaded machine.
+Measured (2 idle CPU cores, 2026-12-25, seed 0): the 8 episodes are 4 pairs sharing a start; at learning rate
+2e-3 sr_student 0.12 / 0.25 / 0.75 / 0.88 at iterations 0 / 20 / 30 / 40, 1.0 from iteration 60 on (every
+tenth iteration); ce_teacher 1.23 -> 0.002; 130 s with the compile. At 1e-3 (150 iterations, the earlier
+setting) 1.0 came from iteration 90 in most samples. At 2e-3 over 100 iterations the last window averaged 0.96,
+hence 120.
 """
 from __future__ import annotations
 
@@ -27,9 +31,9 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-N_EPISODES, ITERS, WINDOW, MIN_SR = 8, 150, 10, 0.9
-OVERRIDES = ["env.mode=discrete", "env.candidates=graph", f"train.finetune_batch={N_EPISODES}",
-             "train.finetune_lr=1e-3", "train.finetune_warmup=0", f"train.finetune_iters={ITERS}",
+N_EPISODES, ITERS, WINDOW, MIN_SR = 8, 120, 10, 0.9
+OVERRIDES = ["env.mode=discrete", "env.candidates=graph", "env.physics=kinematic", f"train.finetune_batch={N_EPISODES}",
+             "train.finetune_lr=2e-3", "train.finetune_warmup=0", f"train.finetune_iters={ITERS}",
              f"train.data_root={ROOT / 'data'}"]
 
 

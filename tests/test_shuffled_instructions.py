@@ -143,6 +143,25 @@ def test_donors_end_beyond_the_success_radius():
     assert (0, 1) in traded or (1, 0) in traded
 
 
+def test_start_goal_choice_splits_success_into_reaching_and_choosing():
+    """Three paths from start (4, 4) of house A to goals 8 m apart, one path from (8, 8): an episode that stopped
+    at its own goal reaches and chose; one that stopped at another goal of its start reaches only; one that ended
+    at a goal without STOP, or stopped at the goal of another start, does not reach. SR 1 / 4, reached 2 / 4."""
+    goals = [(0.0, 0.0), (8.0, 0.0), (0.0, 8.0), (8.0, 10.5)]
+    starts = [(4.0, 4.0)] * 3 + [(8.0, 8.0)]
+    eps = [_host(_Ep(f"e{i}", "A", f"text {i}", np.array([starts[i], goals[i]])), goals[i]) for i in range(4)]
+    ends = [(0.5, 0.0), (0.0, 0.5), (0.0, 8.5), (0.0, 8.0)]
+    stopped, sr = [True, True, False, True], [1.0, 0.0, 0.0, 0.0]
+    recs = [{"episode_id": f"e{i}", "path": np.array([[*starts[i], 0.0], [*ends[i], 0.3]]), "stopped": stopped[i],
+             "metrics": {"sr": sr[i]}} for i in range(4)]
+    got = IS.start_goal_choice(eps, recs[::-1], radius=3.0)          # records are matched by episode id
+    assert got == {"reached": 0.5, "chose": 0.5, "goals_per_start": 2.5, "n": 4}
+    recs[1]["stopped"] = False                                       # nothing reached but the success
+    assert IS.start_goal_choice(eps, recs, radius=3.0)["chose"] == 1.0
+    recs[0]["stopped"], recs[0]["metrics"]["sr"] = False, 0.0
+    assert IS.start_goal_choice(eps, recs, radius=3.0)["chose"] is None
+
+
 def _shared_start_episodes():
     """House S: paths 0 and 1 from start (0, 0) to goals 4 m apart, path 2 from (9, 0), two instructions each;
     house T: paths 0 and 1 from one start, goals 1 m apart (within the success radius)."""
