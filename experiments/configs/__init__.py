@@ -181,7 +181,9 @@ def small_graph() -> Config:
     val_unseen houses (306 episodes). Fine-tuning at batch 64, physics at 2 solver iterations (teleporting moves).
     One H200 (2026-12-25, experiments/results/2026-12-25_h200_small-graph, run B's checkpoint at 700 of 1,050
     planned iterations, seed 0): SynR2R val_unseen SR 33.7 [28.4, 38.6], shuffled instructions 18.6, same-start
-    instructions 19.0; random 3.9, expert 100; val_seen SR 53.1, shuffled 13.5. With starts of 1-3 goals (the
+    instructions 19.0; random 3.9, expert 100; val_seen SR 53.1, shuffled 13.5. One H100 (2026-12-25,
+    experiments/results/2026-12-25_h100_small-graph, 694 of 800 planned iterations, seed 0): SR 32.7 [27.8, 37.9],
+    shuffled 19.0, same-start 19.0; val_seen (128 episodes) SR 43.8, shuffled 16.7. With starts of 1-3 goals (the
     earlier data: --set data.min_goals_per_start=1 data.r2r_paths_train=8 data.r2r_paths_val_seen=2
     data.r2r_paths_unseen=16 data.rxr_goals_per_start=2 data.rxr_paths_train=4 data.rxr_paths_val_seen=1
     data.rxr_paths_unseen=3 data.test_unseen_houses=1; a blind walker could reach 45-53 %) one H100 gave SR 41.1
