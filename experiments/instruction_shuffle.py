@@ -144,22 +144,27 @@ def goals_far(episodes: list, min_distance: float) -> np.ndarray | None:
     (read from i's geodesic field; other houses False); None where min_distance <= 0 (no constraint)."""
     if min_distance <= 0:
         return None
-    import jax
-    from envs_mjx.navgraph import geodesic_lookup
     n = len(episodes)
     far = np.zeros((n, n), bool)
     by_house: dict = {}
     for i, e in enumerate(episodes):
         by_house.setdefault(e.scene_id, []).append(i)
     # one batched lookup per house: every episode's field (a house's fields share its grid) at every goal
-    lookup = jax.vmap(geodesic_lookup, in_axes=(0, 0, 0, None))
     for idx in by_house.values():
         arr = [episodes[i].arrays for i in idx]
-        goals = np.stack([np.asarray(a.goal_xy, np.float32) for a in arr])
-        d = np.asarray(lookup(*(np.stack([np.asarray(getattr(a, k), np.float32) for a in arr])
-                                for k in ("field", "field_origin", "field_resolution")), goals))
-        far[np.ix_(idx, idx)] = d > min_distance
+        far[np.ix_(idx, idx)] = _geodesic_at(arr, np.stack([np.asarray(a.goal_xy, np.float32) for a in arr])) \
+            > min_distance
     return far
+
+
+def _geodesic_at(arrays: list, xy: np.ndarray) -> np.ndarray:
+    """(len(arrays), M) geodesic metres to each episode's goal (its EpisodeArrays' field) at positions xy (M, 2)
+    of its house, in one batched lookup."""
+    import jax
+    from envs_mjx.navgraph import geodesic_lookup
+    lookup = jax.vmap(geodesic_lookup, in_axes=(0, 0, 0, None))
+    return np.asarray(lookup(*(np.stack([np.asarray(getattr(a, k), np.float32) for a in arrays])
+                               for k in ("field", "field_origin", "field_resolution")), np.asarray(xy, np.float32)))
 
 
 def start_goal_choice(episodes: list, records: list[dict], radius: float) -> dict:
@@ -173,31 +178,24 @@ def start_goal_choice(episodes: list, records: list[dict], radius: float) -> dic
     -> {'reached': share of episodes that reach, 'chose': SR / reached (the instructed goal among the reached
     ones; None when none reached), 'goals_per_start': mean count of distinct goals of an episode's start (a
     language-blind walker that reaches picks the instructed one with about 1 / that), 'n': episodes}."""
-    import jax
-    from envs_mjx.navgraph import geodesic_lookup
     by_id = {str(r["episode_id"]): r for r in records}
-    keys = [(e.scene_id, start_key(e)) for e in episodes]
     groups: dict = {}
-    for i, k in enumerate(keys):
-        groups.setdefault(k, []).append(i)
-    lookup = jax.vmap(geodesic_lookup, in_axes=(0, 0, 0, None))
-    reached, success, goals = [], [], []
     for i, e in enumerate(episodes):
-        rec = by_id[str(e.episode_id)]
-        mates = [episodes[j].arrays for j in groups[keys[i]]]
-        goals.append(len({tuple(np.round(np.asarray(a.goal_xy, np.float64), 3)) for a in mates}))
-        success.append(float(rec["metrics"]["sr"]))
-        path = np.asarray(rec["path"])
-        if not rec["stopped"] or len(path) == 0:
-            reached.append(False)
-            continue
-        end = np.asarray(path[-1, :2], np.float32)
-        d = np.asarray(lookup(*(np.stack([np.asarray(getattr(a, k), np.float32) for a in mates])
-                                for k in ("field", "field_origin", "field_resolution")), end))
-        reached.append(bool((d <= radius).any()))       # metrics.within_success's inclusive rule
-    r = float(np.mean(reached)) if episodes else 0.0
-    return {"reached": r, "chose": float(np.mean(success)) / r if r > 0 else None,
-            "goals_per_start": float(np.mean(goals)) if goals else 0.0, "n": len(episodes)}
+        groups.setdefault((e.scene_id, start_key(e)), []).append(i)
+    reached, goals = np.zeros(len(episodes), bool), np.zeros(len(episodes))
+    for idx in groups.values():
+        arr = [episodes[i].arrays for i in idx]
+        goals[idx] = len({tuple(np.round(np.asarray(a.goal_xy, np.float64), 3)) for a in arr})
+        recs = [by_id[str(episodes[i].episode_id)] for i in idx]
+        ends = [(i, np.asarray(r["path"])[-1, :2]) for i, r in zip(idx, recs) if r["stopped"] and len(r["path"])]
+        if ends:
+            # one lookup per start: every goal's field of the start at every end position that STOPped there
+            d = _geodesic_at(arr, np.stack([xy for _, xy in ends]))
+            reached[[i for i, _ in ends]] = (d <= radius).any(0)      # metrics.within_success's inclusive rule
+    sr = np.array([float(by_id[str(e.episode_id)]["metrics"]["sr"]) for e in episodes])
+    r = float(reached.mean()) if episodes else 0.0
+    return {"reached": r, "chose": float(sr.mean()) / r if r > 0 else None,
+            "goals_per_start": float(goals.mean()) if episodes else 0.0, "n": len(episodes)}
 
 
 def shuffle_episodes(episodes: list, seed: int, min_goal_distance: float = 0.0,
